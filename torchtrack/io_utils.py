@@ -1,0 +1,93 @@
+"""Atomic, pickle-free file writing and checked npz loading."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+
+from .errors import DataFileError
+
+CHECKSUM_KEY = "checksum_sha256"
+
+
+def array_checksum(arrays: Mapping[str, np.ndarray]) -> str:
+    """SHA-256 over every array's name, dtype, shape and bytes, in sorted key order."""
+    h = hashlib.sha256()
+    for key in sorted(k for k in arrays if k != CHECKSUM_KEY):
+        a = np.ascontiguousarray(arrays[key])
+        h.update(key.encode())
+        h.update(str(a.dtype.str).encode())
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` through a temp file in the same folder, then rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def save_npz_checked(path: str | os.PathLike, arrays: Mapping[str, np.ndarray],
+                     compressed: bool = True) -> Path:
+    """Save arrays (no object dtypes) plus a content checksum, atomically."""
+    import io
+
+    arrays = {k: np.asarray(v) for k, v in arrays.items()}
+    for k, v in arrays.items():
+        if v.dtype == object:
+            raise TypeError(f"array {k!r} has object dtype; npz files here load without pickle")
+    arrays[CHECKSUM_KEY] = np.array(array_checksum(arrays))
+    buf = io.BytesIO()
+    (np.savez_compressed if compressed else np.savez)(buf, **arrays)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def load_npz_checked(path: str | os.PathLike, required: Mapping[str, int] | None = None,
+                     what: str = "data file") -> dict[str, np.ndarray]:
+    """Load an npz written by :func:`save_npz_checked`, verifying its checksum.
+
+    ``required`` maps array names to their expected number of dimensions.
+    Raises :class:`DataFileError` naming the file for every problem.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise DataFileError(path, f"{what} not found")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as exc:
+        raise DataFileError(path, f"{what} is truncated or not an npz archive ({exc})") from None
+    if CHECKSUM_KEY not in arrays:
+        raise DataFileError(path, f"{what} carries no checksum")
+    stored = str(arrays[CHECKSUM_KEY])
+    if array_checksum(arrays) != stored:
+        raise DataFileError(path, f"{what} is corrupted: checksum mismatch")
+    for key, ndim in (required or {}).items():
+        if key not in arrays:
+            raise DataFileError(path, f"{what} lacks array {key!r}")
+        if arrays[key].ndim != ndim:
+            raise DataFileError(path, f"{what}: array {key!r} has {arrays[key].ndim} dims, expected {ndim}")
+    return arrays
