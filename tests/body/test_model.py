@@ -1,0 +1,164 @@
+"""BodyModel: rest pose, batching, Jacobians vs autograd, joints inside the mesh."""
+
+import math
+
+import pytest
+import torch
+from torch.func import jacfwd
+
+from torchtrack.body import skeleton as sk
+
+
+def random_pose(B, gen, dtype=torch.float64, at_limits=False):
+    lo, hi = sk.dof_limits(dtype)
+    lo = torch.where(torch.isinf(lo), torch.full_like(lo, -math.pi), lo)
+    hi = torch.where(torch.isinf(hi), torch.full_like(hi, math.pi), hi)
+    u = torch.rand(B, sk.NUM_DOF, generator=gen, dtype=dtype)
+    if at_limits:
+        u = (u > 0.5).to(dtype)
+    pose = lo + (hi - lo) * u
+    pose[:, :3] = torch.randn(B, 3, generator=gen, dtype=dtype) * 0.5
+    return pose
+
+
+def rel_err(a, b):
+    return ((a - b).abs().max() / b.abs().max()).item()
+
+
+def test_rest_pose_reproduces_template(body_model):
+    m = body_model
+    out = m(torch.zeros(1, 13), torch.zeros(1, sk.NUM_DOF))
+    assert out.vertices.shape == (1, 6449, 3)
+    assert (out.vertices[0] - m.template).abs().max() < 1e-5
+    assert torch.allclose(out.joints[0], m.joint_template, atol=1e-5)
+    assert torch.allclose(out.rotations[0], torch.eye(3).expand(51, 3, 3), atol=1e-6)
+
+
+def test_translation_and_yaw_are_rigid(body_model):
+    m = body_model
+    pose = torch.zeros(1, sk.NUM_DOF)
+    pose[0, :3] = torch.tensor([0.3, -1.0, 0.2])
+    pose[0, 3] = math.pi / 2
+    v = m(torch.zeros(1, 13), pose).vertices[0]
+    root = m.joint_template[0]
+    c, s = 0.0, 1.0
+    R = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    expected = (m.template - root) @ R.T + root + pose[0, :3]
+    assert (v - expected).abs().max() < 1e-5
+
+
+@pytest.mark.parametrize("at_limits", [False, True])
+def test_analytic_jacobians_match_autograd(body_model, at_limits):
+    m = body_model.double()
+    try:
+        gen = torch.Generator().manual_seed(1 + at_limits)
+        for trial in range(2):
+            shape = torch.randn(1, 13, generator=gen, dtype=torch.float64)
+            pose = random_pose(1, gen, at_limits=at_limits)
+            idx = torch.randperm(m.num_vertices, generator=gen)[:400]
+            jac = m.jacobian(shape, pose, idx)
+
+            def verts(s, p):
+                return m(s[None], p[None], normals=False).vertices[0, idx]
+
+            def joints(s, p):
+                return m(s[None], p[None], normals=False).joints[0]
+
+            jvs, jvp = jacfwd(verts, argnums=(0, 1))(shape[0], pose[0])
+            jjs, jjp = jacfwd(joints, argnums=(0, 1))(shape[0], pose[0])
+            assert rel_err(jac.vertices_shape[0], jvs) < 1e-8
+            assert rel_err(jac.vertices_pose[0], jvp) < 1e-8
+            assert rel_err(jac.joints_shape[0], jjs) < 1e-8
+            assert rel_err(jac.joints_pose[0], jjp) < 1e-8
+            # explicit rest meshes: pose-only Jacobian agrees too
+            rest = m.rest_vertices(shape)
+            jr = m.pose_jacobian_rest(rest, pose, idx)
+            assert rel_err(jr.vertices_pose[0], jvp) < 1e-8
+    finally:
+        body_model.float()
+
+
+def test_full_jacobian_default_indices(body_model):
+    gen = torch.Generator().manual_seed(3)
+    jac = body_model.jacobian(torch.zeros(1, 13), random_pose(1, gen, torch.float32))
+    assert jac.vertices_pose.shape == (1, 6449, 3, 31)
+    assert jac.vertices_shape.shape == (1, 6449, 3, 13)
+    assert torch.isfinite(jac.vertices_pose).all()
+
+
+def test_batched_equals_per_item(body_model):
+    m = body_model.double()  # float64, so that batched and per-item agree to rounding
+    try:
+        gen = torch.Generator().manual_seed(4)
+        shape = torch.randn(4, 13, generator=gen, dtype=torch.float64)
+        pose = random_pose(4, gen)
+        out = m(shape, pose)
+        fast = m.joints(shape, pose)
+        sub = torch.arange(0, 6449, 50)
+        jac = m.jacobian(shape, pose, sub)
+        for b in range(4):
+            one = m(shape[b:b + 1], pose[b:b + 1])
+            assert torch.allclose(out.vertices[b], one.vertices[0], atol=1e-10)
+            assert torch.allclose(out.normals[b], one.normals[0], atol=1e-8)
+            assert torch.allclose(out.joints[b], one.joints[0], atol=1e-10)
+            j1 = m.jacobian(shape[b:b + 1], pose[b:b + 1], sub)
+            assert torch.allclose(jac.vertices_pose[b], j1.vertices_pose[0], atol=1e-10)
+            assert torch.allclose(jac.vertices_shape[b], j1.vertices_shape[0], atol=1e-10)
+        # the joints-only fast path uses float32 precomputed joint bases
+        assert torch.allclose(fast, out.joints, atol=1e-5)
+    finally:
+        body_model.float()
+
+
+def test_normals_are_unit_and_outward(body_model):
+    m = body_model
+    out = m(torch.zeros(1, 13), torch.zeros(1, sk.NUM_DOF))
+    n, v = out.normals[0], out.vertices[0]
+    assert torch.allclose(n.norm(dim=-1), torch.ones(6449), atol=1e-4)
+    trimesh = pytest.importorskip("trimesh")
+    mesh = trimesh.Trimesh(v.numpy(), m.faces.numpy(), process=False)
+    assert mesh.is_watertight and mesh.volume > 0  # consistent outward winding
+    # slow twin: area-weighted sum of trimesh's face normals per vertex
+    import numpy as np
+
+    acc = np.zeros((len(v), 3))
+    for k in range(3):
+        np.add.at(acc, mesh.faces[:, k], mesh.face_normals * mesh.area_faces[:, None])
+    ref = acc / np.linalg.norm(acc, axis=1, keepdims=True)
+    assert np.abs(n.numpy() - ref).max() < 1e-4
+
+
+def test_joints_inside_mesh_for_random_shapes(body_model):
+    trimesh = pytest.importorskip("trimesh")
+    m = body_model
+    gen = torch.Generator().manual_seed(5)
+    shapes = (torch.rand(6, 13, generator=gen) * 2 - 1) * 3.0
+    shapes[0] = 3.0
+    shapes[1] = -3.0
+    faces = m.faces.numpy()
+    for s in shapes:
+        rest = m.rest_vertices(s[None])[0]
+        joints = m.rest_joints(rest[None])[0].numpy()
+        mesh = trimesh.Trimesh(rest.numpy(), faces, process=False)
+        inside = mesh.contains(joints)
+        assert inside.all(), [sk.JOINT_NAMES[i] for i in (~inside).nonzero()[0]]
+
+
+def test_float64_and_device_follow_inputs(body_model):
+    m = body_model.double()
+    try:
+        out = m(torch.zeros(2, 5, dtype=torch.float64), torch.zeros(1, 31, dtype=torch.float64))
+        assert out.vertices.dtype == torch.float64 and out.vertices.shape[0] == 2
+    finally:
+        body_model.float()
+
+
+def test_bad_pose_width_is_a_clear_error(body_model):
+    with pytest.raises(ValueError, match="pose must be"):
+        body_model(torch.zeros(1, 13), torch.zeros(1, 30))
+
+
+def test_actor_lookup(body_model):
+    assert body_model.actor_vertices("F1").shape == (6449, 3)
+    with pytest.raises(KeyError, match="unknown actor"):
+        body_model.actor_vertices("X9")

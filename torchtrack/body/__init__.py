@@ -1,0 +1,8 @@
+"""Body model: PCA shape space, 51-joint skeleton with 31 DoF, skinning, Jacobians."""
+
+from . import skeleton
+from .model import BodyJacobian, BodyModel, BodyOutput
+from .model_data import BodyModelData, load_body_model_data, model_path
+
+__all__ = ["BodyModel", "BodyOutput", "BodyJacobian", "BodyModelData", "load_body_model_data",
+           "model_path", "skeleton"]

@@ -1,0 +1,184 @@
+"""Pure functional forward kinematics and linear blend skinning.
+
+Glossary: B batch, P vertices, J joints (51), n rotation slots, K skin influences.
+Joint rest frames are parallel to the world axes, so a joint's rest transform is
+a translation to its rest position ``o_j``. Global transforms:
+
+    R_j = R_parent(j) @ L_j,     g_j = g_parent(j) + R_parent(j) @ (o_j - o_parent(j))
+    R_root = L_root,             g_root = o_root + t
+
+and a vertex skinned to joint j moves to ``R_j (v - o_j) + g_j``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+
+class Kinematics(NamedTuple):
+    """Global joint rotations (B, J, 3, 3) and positions (B, J, 3)."""
+
+    rotations: torch.Tensor
+    positions: torch.Tensor
+
+
+def matmul3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Batched product of small matrices (..., i, k) @ (..., k, j) by broadcasting.
+
+    Much faster than ``torch.matmul`` for millions of 3x3 products on the CPU.
+    """
+    return sum(a[..., :, k, None] * b[..., None, k, :] for k in range(a.shape[-1]))
+
+
+def matvec3(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Batched (..., i, k) @ (..., k) -> (..., i) by broadcasting."""
+    return sum(a[..., :, k] * v[..., None, k] for k in range(a.shape[-1]))
+
+
+def cross3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Cross product over the last dim (size 3) with broadcasting."""
+    a0, a1, a2 = a.unbind(-1)
+    b0, b1, b2 = b.unbind(-1)
+    return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
+
+
+def axis_rotations(axes: torch.Tensor, angles: torch.Tensor) -> torch.Tensor:
+    """Rodrigues rotations about unit ``axes`` (n, 3) by ``angles`` (B, n) -> (B, n, 3, 3).
+
+    R = cos(t) I + sin(t) [a]x + (1 - cos(t)) a a^T, which needs exactly unit axes.
+    """
+    x, y, z = axes.unbind(-1)
+    zero = torch.zeros_like(x)
+    K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(-1, 3, 3)
+    aaT = axes[:, :, None] * axes[:, None, :]
+    s = torch.sin(angles)[..., None, None]
+    c = torch.cos(angles)[..., None, None]
+    eye = torch.eye(3, dtype=angles.dtype, device=angles.device)
+    return c * eye + s * K + (1 - c) * aaT
+
+
+def local_rotations(slot_rotations: torch.Tensor, joint_slots: torch.Tensor) -> torch.Tensor:
+    """Local rotations (B, R, 3, 3) of the rotating joints as ordered products of slot rotations.
+
+    slot_rotations (B, n, 3, 3); joint_slots (R, 3) long, slot index per position, -1 = none.
+    """
+    B = slot_rotations.shape[0]
+    eye = torch.eye(3, dtype=slot_rotations.dtype, device=slot_rotations.device)
+    padded = torch.cat([slot_rotations, eye.expand(B, 1, 3, 3)], 1)  # index n = identity
+    idx = torch.where(joint_slots < 0, slot_rotations.shape[1], joint_slots)
+    R = padded[:, idx[:, 0]]
+    for k in range(1, idx.shape[1]):
+        if bool((joint_slots[:, k] >= 0).any()):
+            R = matmul3(R, padded[:, idx[:, k]])
+    return R
+
+
+class SkeletonIndex(NamedTuple):
+    """Index tables for forward kinematics over the R rotating joints (those with DoF).
+
+    A fixed joint's global rotation is that of its nearest rotating ancestor, so FK
+    runs over the rotating joints only and places all J joints in one step:
+    ``g_j = g_a + R_a (o_j - o_a)`` with a the nearest rotating strict ancestor of j.
+
+    rotating (R,) joint ids, topologically ordered, rotating[0] = root;
+    levels: per depth of the reduced tree, (positions in ``rotating``, parent positions);
+    rotation_source (J,) position of the nearest rotating ancestor-or-self;
+    position_source (J,) position of the nearest rotating strict ancestor (0 for the root).
+    """
+
+    rotating: torch.Tensor
+    levels: list[tuple[torch.Tensor, torch.Tensor]]
+    rotation_source: torch.Tensor
+    position_source: torch.Tensor
+
+
+def skeleton_index(parents: tuple[int, ...], rotating: list[int]) -> SkeletonIndex:
+    """Build :class:`SkeletonIndex` for a tree (``parents``, -1 = root) and its rotating joints."""
+    rotating = sorted(rotating)
+    if parents[rotating[0]] != -1:
+        raise ValueError("the root joint must be rotating")
+    pos = {j: k for k, j in enumerate(rotating)}
+
+    def nearest(j: int, strict: bool) -> int:
+        a = parents[j] if strict else j
+        while a >= 0 and a not in pos:
+            a = parents[a]
+        return pos[a] if a >= 0 else 0
+
+    depth = {}
+    for j in rotating:
+        depth[j] = 0 if parents[j] < 0 else depth[rotating[nearest(j, True)]] + 1
+    levels = []
+    for d in range(max(depth.values()) + 1):
+        members = [pos[j] for j in rotating if depth[j] == d]
+        par = [nearest(rotating[k], True) for k in members]
+        levels.append((torch.tensor(members), torch.tensor(par)))
+    J = len(parents)
+    return SkeletonIndex(torch.tensor(rotating), levels,
+                         torch.tensor([nearest(j, False) for j in range(J)]),
+                         torch.tensor([nearest(j, True) for j in range(J)]))
+
+
+def forward_kinematics(local: torch.Tensor, rest_joints: torch.Tensor, translation: torch.Tensor,
+                       index: SkeletonIndex) -> Kinematics:
+    """Global transforms of all J joints.
+
+    local (B, R, 3, 3) local rotations of the rotating joints; rest_joints (B, J, 3);
+    translation (B, 3) of the root. Levels are computed from the previous one only and
+    concatenated once (no full-size copies per level).
+    """
+    o_rot = rest_joints[:, index.rotating]
+    root = index.levels[0][0]
+    Rs, gs, done = [local[:, root]], [o_rot[:, root] + translation[:, None]], [root]
+    for members, par in index.levels[1:]:
+        prev = torch.cat(done)
+        where = (par[:, None] == prev[None]).nonzero()[:, 1]
+        Rall, gall = torch.cat(Rs, 1), torch.cat(gs, 1)
+        Rp, gp = Rall[:, where], gall[:, where]
+        Rs.append(matmul3(Rp, local[:, members]))
+        gs.append(gp + matvec3(Rp, o_rot[:, members] - o_rot[:, par]))
+        done.append(members)
+    order = torch.argsort(torch.cat(done))
+    R_rot, g_rot = torch.cat(Rs, 1)[:, order], torch.cat(gs, 1)[:, order]
+    src = index.position_source
+    R_src = R_rot[:, src]
+    g = g_rot[:, src] + matvec3(R_src, rest_joints - o_rot[:, src])
+    g[:, index.rotating[0]] = g_rot[:, 0]
+    return Kinematics(R_rot[:, index.rotation_source], g)
+
+
+def skinning_transforms(kin: Kinematics, rest_joints: torch.Tensor) -> torch.Tensor:
+    """Per-joint skinning transforms (B, J, 3, 4): v -> R_j v + (g_j - R_j o_j)."""
+    t = kin.positions - matvec3(kin.rotations, rest_joints)
+    return torch.cat([kin.rotations, t[..., None]], -1)
+
+
+def blend_skin(rest_vertices: torch.Tensor, transforms: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Linear blend skinning: rest vertices (B, P, 3), transforms (B, J, 3, 4), dense weights (P, J)."""
+    B, J = transforms.shape[:2]
+    M = (weights @ transforms.reshape(B, J, 12)).reshape(B, -1, 3, 4)
+    return matvec3(M[..., :3], rest_vertices) + M[..., 3]
+
+
+def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Area-weighted unit vertex normals (B, P, 3) of vertices (B, P, 3), faces (F, 3)."""
+    a, b, c = (vertices[:, faces[:, k]] for k in range(3))
+    fn = torch.linalg.cross(b - a, c - a)
+    n = torch.zeros_like(vertices)
+    for k in range(3):
+        n = n.index_add(1, faces[:, k], fn)
+    return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+
+def ancestor_matrix(parents: tuple[int, ...]) -> torch.Tensor:
+    """anc (J, J) bool: anc[i, j] is True when j is i or an ancestor of i."""
+    J = len(parents)
+    anc = torch.zeros(J, J, dtype=torch.bool)
+    for i in range(J):
+        j = i
+        while j >= 0:
+            anc[i, j] = True
+            j = parents[j]
+    return anc
