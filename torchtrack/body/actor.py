@@ -1,0 +1,74 @@
+"""Actors: a person's rest-pose body, saved as a versioned, pickle-free actor file.
+
+An actor file (``.actor.npz``) holds the rest vertices (P, 3) and, when the body
+came from shape estimation, its shape coefficients (S,) in units of the PCA
+standard deviations. The body-model checksum ties it to the model it was made
+with; loading refuses a file made for another model.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import DataFileError
+from ..io_utils import load_npz_checked, save_npz_checked
+
+ACTOR_FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Actor:
+    """A body to track: name, rest vertices (P, 3), optional shape (S,), provenance."""
+
+    name: str
+    rest_vertices: torch.Tensor
+    shape: torch.Tensor | None = None
+    source: str = "fit"  # "fit", "benchmark" (ground truth), "mean" (un-personalised), "projected"
+    model_checksum: str = ""
+
+    @classmethod
+    def from_shape(cls, model, shape: torch.Tensor, name: str, source: str = "fit") -> "Actor":
+        """Actor of shape coefficients (S,) under ``model``."""
+        shape = shape.detach().reshape(1, -1).to(model.template)
+        return cls(name, model.rest_vertices(shape)[0], shape[0], source, model.model_checksum)
+
+    @classmethod
+    def mean(cls, model) -> "Actor":
+        """The un-personalised mean body (for the Baak-style baseline)."""
+        return cls.from_shape(model, torch.zeros(1, model.num_components), "mean", "mean")
+
+    @classmethod
+    def benchmark(cls, model, name: str) -> "Actor":
+        """A held-out benchmark actor (ground-truth rest mesh, outside the shape span)."""
+        return cls(name, model.actor_vertices(name), None, "benchmark", model.model_checksum)
+
+    def save(self, path: str | os.PathLike) -> Path:
+        arrays = {"format_version": np.array(ACTOR_FORMAT_VERSION), "name": np.array(self.name),
+                  "source": np.array(self.source), "model_checksum": np.array(self.model_checksum),
+                  "rest_vertices": self.rest_vertices.detach().cpu().float().numpy()}
+        if self.shape is not None:
+            arrays["shape"] = self.shape.detach().cpu().float().numpy()
+        return save_npz_checked(path, arrays)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, model=None) -> "Actor":
+        """Load an actor file; with ``model``, refuse one made for a different body model."""
+        a = load_npz_checked(path, {"rest_vertices": 2, "format_version": 0}, what="actor file")
+        if int(a["format_version"]) != ACTOR_FORMAT_VERSION:
+            raise DataFileError(path, f"actor file version {int(a['format_version'])}, "
+                                      f"this torchtrack reads {ACTOR_FORMAT_VERSION}")
+        checksum = str(a.get("model_checksum", ""))
+        if model is not None:
+            if a["rest_vertices"].shape != tuple(model.template.shape):
+                raise DataFileError(path, f"actor has {a['rest_vertices'].shape[0]} vertices, "
+                                          f"the body model {model.num_vertices}")
+            if checksum and model.model_checksum and checksum != model.model_checksum:
+                raise DataFileError(path, "actor was made with a different body model "
+                                          f"({checksum[:12]}..., loaded model {model.model_checksum[:12]}...)")
+        shape = torch.from_numpy(a["shape"].copy()) if "shape" in a else None
+        return cls(str(a["name"]), torch.from_numpy(a["rest_vertices"].copy()), shape, str(a["source"]), checksum)
