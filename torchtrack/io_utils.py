@@ -94,3 +94,43 @@ def load_npz_checked(path: str | os.PathLike, required: Mapping[str, int] | None
         if arrays[key].ndim != ndim:
             raise DataFileError(path, f"{what}: array {key!r} has {arrays[key].ndim} dims, expected {ndim}")
     return arrays
+
+
+def write_ply(path: str | os.PathLike, vertices, faces, vertex_colors=None) -> Path:
+    """Write a triangle mesh as binary PLY, atomically. vertices (P, 3) metres, faces (F, 3),
+    optional vertex_colors (P, 3|4) uint8."""
+    import trimesh
+
+    v = np.asarray(vertices.detach().cpu() if hasattr(vertices, "detach") else vertices, dtype=np.float64)
+    f = np.asarray(faces.detach().cpu() if hasattr(faces, "detach") else faces, dtype=np.int64)
+    mesh = trimesh.Trimesh(v, f, vertex_colors=vertex_colors, process=False)
+    return atomic_write_bytes(path, mesh.export(file_type="ply"))
+
+
+def write_png(path: str | os.PathLike, image: np.ndarray) -> Path:
+    """Write an image (H, W) or (H, W, 3) RGB uint8/uint16 as PNG, atomically."""
+    import cv2
+
+    img = np.asarray(image)
+    if img.ndim == 3:
+        img = img[..., ::-1]  # RGB -> BGR for OpenCV
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img))
+    if not ok:
+        raise ValueError(f"could not encode {path} as PNG")
+    return atomic_write_bytes(path, buf.tobytes())
+
+
+def colorize_depth(depth: np.ndarray, near: float | None = None, far: float | None = None) -> np.ndarray:
+    """Depth (H, W) metres -> RGB uint8 (red near, blue far, black = no return)."""
+    import cv2
+
+    d = np.asarray(depth, dtype=np.float64)
+    valid = d > 0
+    if not valid.any():
+        return np.zeros((*d.shape, 3), np.uint8)
+    lo = d[valid].min() if near is None else near
+    hi = d[valid].max() if far is None else far
+    t = np.clip((d - lo) / max(hi - lo, 1e-6), 0, 1)
+    rgb = cv2.applyColorMap((255 * (1 - t)).astype(np.uint8), cv2.COLORMAP_JET)[..., ::-1]
+    rgb[~valid] = 0
+    return rgb
