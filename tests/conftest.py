@@ -4,7 +4,10 @@ from pathlib import Path
 import pytest
 import torch
 
+from torchtrack.runtime import keep_freed_memory
+
 torch.set_num_threads(min(2, os.cpu_count() or 1))
+keep_freed_memory()
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 

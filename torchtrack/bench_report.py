@@ -13,6 +13,10 @@ from typing import Callable, Sequence
 import torch
 
 from .io_utils import atomic_write_text
+from .runtime import keep_freed_memory
+
+# Benchmarks measure steady-state speed: keep freed memory for reuse (see torchtrack.runtime).
+keep_freed_memory()
 
 BENCH_DIR = Path(__file__).resolve().parents[1] / "bench"
 
@@ -21,7 +25,7 @@ def machine_info() -> dict:
     """Platform, CPU count, torch version and threads, CUDA device if any."""
     info = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
             "cpu_count": os.cpu_count(), "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
-            "python": platform.python_version()}
+            "python": platform.python_version(), "load_average_1min": os.getloadavg()[0]}
     if torch.cuda.is_available():
         info["cuda_device"] = torch.cuda.get_device_name(0)
     return info

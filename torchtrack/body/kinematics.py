@@ -121,31 +121,49 @@ def skeleton_index(parents: tuple[int, ...], rotating: list[int]) -> SkeletonInd
                          torch.tensor([nearest(j, True) for j in range(J)]))
 
 
+def global_rotations(local: torch.Tensor, index: SkeletonIndex) -> torch.Tensor:
+    """Global rotations (B, R, 3, 3) of the rotating joints from their local rotations (B, R, 3, 3)."""
+    root = index.levels[0][0]
+    Rs, done = [local[:, root]], [root]
+    for members, par in index.levels[1:]:
+        where = (par[:, None] == torch.cat(done)[None]).nonzero()[:, 1]
+        Rs.append(matmul3(torch.cat(Rs, 1)[:, where], local[:, members]))
+        done.append(members)
+    return torch.cat(Rs, 1)[:, torch.argsort(torch.cat(done))]
+
+
+def place_joints(R_rot: torch.Tensor, rest: torch.Tensor, root_position: torch.Tensor,
+                 index: SkeletonIndex) -> torch.Tensor:
+    """Joint positions (B, J, 3) from rotating-joint rotations (B, R, 3, 3) and rest positions (B, J, 3).
+
+    g_j = g_a + R_a (o_j - o_a), a = nearest rotating strict ancestor; g_root = root_position (B, 3).
+    Linear in (rest, root_position), so it also propagates their derivatives.
+    """
+    o_rot = rest[:, index.rotating]
+    root = index.levels[0][0]
+    gs, done = [root_position[:, None]], [root]
+    for members, par in index.levels[1:]:
+        where = (par[:, None] == torch.cat(done)[None]).nonzero()[:, 1]
+        Rp, gp = R_rot[:, par], torch.cat(gs, 1)[:, where]
+        gs.append(gp + matvec3(Rp, o_rot[:, members] - o_rot[:, par]))
+        done.append(members)
+    g_rot = torch.cat(gs, 1)[:, torch.argsort(torch.cat(done))]
+    src = index.position_source
+    g = g_rot[:, src] + matvec3(R_rot[:, src], rest - o_rot[:, src])
+    root_joint = index.rotating[0]
+    return torch.cat([g[:, :root_joint], g_rot[:, :1], g[:, root_joint + 1:]], 1)
+
+
 def forward_kinematics(local: torch.Tensor, rest_joints: torch.Tensor, translation: torch.Tensor,
                        index: SkeletonIndex) -> Kinematics:
     """Global transforms of all J joints.
 
     local (B, R, 3, 3) local rotations of the rotating joints; rest_joints (B, J, 3);
-    translation (B, 3) of the root. Levels are computed from the previous one only and
-    concatenated once (no full-size copies per level).
+    translation (B, 3) of the root.
     """
-    o_rot = rest_joints[:, index.rotating]
-    root = index.levels[0][0]
-    Rs, gs, done = [local[:, root]], [o_rot[:, root] + translation[:, None]], [root]
-    for members, par in index.levels[1:]:
-        prev = torch.cat(done)
-        where = (par[:, None] == prev[None]).nonzero()[:, 1]
-        Rall, gall = torch.cat(Rs, 1), torch.cat(gs, 1)
-        Rp, gp = Rall[:, where], gall[:, where]
-        Rs.append(matmul3(Rp, local[:, members]))
-        gs.append(gp + matvec3(Rp, o_rot[:, members] - o_rot[:, par]))
-        done.append(members)
-    order = torch.argsort(torch.cat(done))
-    R_rot, g_rot = torch.cat(Rs, 1)[:, order], torch.cat(gs, 1)[:, order]
-    src = index.position_source
-    R_src = R_rot[:, src]
-    g = g_rot[:, src] + matvec3(R_src, rest_joints - o_rot[:, src])
-    g[:, index.rotating[0]] = g_rot[:, 0]
+    R_rot = global_rotations(local, index)
+    root_position = rest_joints[:, index.rotating[0]] + translation
+    g = place_joints(R_rot, rest_joints, root_position, index)
     return Kinematics(R_rot[:, index.rotation_source], g)
 
 

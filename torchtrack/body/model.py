@@ -91,9 +91,11 @@ class BodyModel(nn.Module):
         # strict[i, s]: slot s rotates a proper ancestor of joint i (so it moves joint i)
         strict = anc[:, slot_joint] & (torch.arange(J)[:, None] != slot_joint[None])
         self.register_buffer("strict_ancestor", strict)
-        # subtree weight of each influence: w_pk if slot s's joint is an ancestor-or-self of j_pk
-        in_subtree = anc[self.skin_joints][:, :, slot_joint]  # (P, K, n)
+        # subtree weight of each influence: w_pk if rotating joint r is an ancestor-or-self of j_pk
+        rot_joints = torch.tensor(sorted(set(table.joint)))
+        in_subtree = anc[self.skin_joints][:, :, rot_joints]  # (P, K, R)
         self.register_buffer("subtree_weights", self.skin_weights[..., None] * in_subtree)
+        self.register_buffer("slot_rotating", torch.searchsorted(rot_joints, slot_joint))  # slot -> r
         rotating = sorted(set(table.joint))
         index = kin.skeleton_index(sk.JOINT_PARENTS, rotating)
         self.register_buffer("rotating", index.rotating)
@@ -104,13 +106,9 @@ class BodyModel(nn.Module):
             self.register_buffer(f"_level{d}_par", par, persistent=False)
         self._num_levels = d + 1
         self.register_buffer("rotating_slots", joint_slots[index.rotating])
-        # full-tree levels for the shape-derivative recursion
-        depth = []
-        for p in sk.JOINT_PARENTS:
-            depth.append(0 if p < 0 else depth[p] + 1)
-        self._tree_levels = [(torch.tensor([j for j in range(J) if depth[j] == d]),
-                              torch.tensor([max(sk.JOINT_PARENTS[j], 0) for j in range(J) if depth[j] == d]))
-                             for d in range(max(depth) + 1)]
+        # slot_of_rotating[r, s] = 1 when slot s rotates rotating joint r
+        self.register_buffer("slot_of_rotating", (self.slot_rotating[None] == torch.arange(len(rot_joints))[:, None]).float())
+        self.register_buffer("strict_ancestor_rot", anc[:, rot_joints] & (torch.arange(J)[:, None] != rot_joints[None]))
 
     # ----------------------------------------------------------------- sizes
     @property
@@ -240,41 +238,65 @@ class BodyModel(nn.Module):
         return a / a.norm(dim=-1, keepdim=True)
 
     def _pose_terms(self, rest_v, joints0, k, E, idx):
+        """d/d pose of vertices (B, V, 3, 31) and joints (B, J, 3, 31).
+
+        A slot s rotating joint r about world axis w_s moves a point x skinned to r's
+        subtree by w_s x (x - g_r). Summed over influences and slots and pushed through
+        the coupling C: dv/dq_d = sum_r M_rd (m_r - W_r g_r), with M_rd = sum_{s of r} C_sd [w_s]x,
+        m_r = sum of subtree-weighted skinned influences, W_r their weight.
+        """
+        dt = E.dtype
         omega = self._slot_axes_world(k, E)  # (B, n, 3)
+        skew = _skew(omega)  # (B, n, 3, 3)
+        C = self.coupling.to(dt)
+        Msel = self.slot_of_rotating.to(dt)  # (R, n)
+        M = torch.einsum("rs,sd,bsij->brdij", Msel, C, skew)  # (B, R, 31, 3, 3)
         T = kin.skinning_transforms(k, joints0)  # (B, J, 3, 4)
         Tv = T[:, self.skin_joints[idx]]  # (B, V, K, 3, 4)
         v_inf = kin.matvec3(Tv[..., :3], rest_v[:, :, None]) + Tv[..., 3]  # (B, V, K, 3)
-        sub = self.subtree_weights[idx].to(E.dtype)  # (V, K, n)
-        m = torch.einsum("vkn,bvkc->bvnc", sub, v_inf)
-        pivot = k.positions[:, self.slot_joint]  # (B, n, 3)
-        r = m - sub.sum(1)[None, ..., None] * pivot[:, None]
-        d_theta = kin.cross3(omega[:, None], r)  # (B, V, n, 3)
-        jv = torch.einsum("bvnc,nd->bvcd", d_theta, self.coupling.to(E.dtype))
-        rj = (k.positions[:, :, None] - pivot[:, None]) * self.strict_ancestor[None, ..., None]
-        jj = torch.einsum("bjnc,nd->bjcd", kin.cross3(omega[:, None], rj),
-                          self.coupling.to(E.dtype))
-        eye = torch.eye(3, dtype=E.dtype, device=E.device)
-        wsum = self.skin_weights[idx].to(E.dtype).sum(-1)  # 1 up to the data's rounding
-        jv = torch.cat([wsum[None, :, None, None] * eye.expand(*jv.shape[:2], 3, 3), jv[..., 3:]], -1)
-        jj = torch.cat([eye.expand(*jj.shape[:2], 3, 3), jj[..., 3:]], -1)
+        sub = self.subtree_weights if idx.shape[0] == self.num_vertices else self.subtree_weights[idx]
+        sub = sub.to(dt)  # (V, K, R)
+        pivot = k.positions[:, self.rotating]  # (B, R, 3)
+        r = torch.einsum("vkr,bvkc->bvrc", sub, v_inf) - sub.sum(1)[None, ..., None] * pivot[:, None]
+        B, V, R = r.shape[:3]
+        jv = (r.reshape(B, V, R * 3) @ M.permute(0, 1, 4, 2, 3).reshape(B, R * 3, 31 * 3))
+        jv = jv.reshape(B, V, 31, 3).transpose(2, 3)
+        rj = (k.positions[:, :, None] - pivot[:, None]) * self.strict_ancestor_rot[None, ..., None]
+        jj = torch.einsum("bjrc,brdic->bjid", rj, M)
+        eye = torch.eye(3, dtype=dt, device=E.device)
+        wsum = self.skin_weights[idx].to(dt).sum(-1)  # 1 up to the data's rounding
+        jv = torch.cat([wsum[None, :, None, None] * eye.expand(B, V, 3, 3), jv[..., 3:]], -1)
+        jj = torch.cat([eye.expand(B, jj.shape[1], 3, 3), jj[..., 3:]], -1)
         return jv, jj
 
     def _shape_terms(self, k: kin.Kinematics, idx: torch.Tensor, S: int, dtype):
-        D = self.shape_dirs[:S].to(dtype).permute(1, 2, 0)  # (P, 3, S)
-        dO = self._regress(self.shape_dirs[:S].to(dtype)).permute(1, 2, 0)  # (J, 3, S)
-        B = k.rotations.shape[0]
-        dev = dO.device
-        root, _ = self._tree_levels[0]
-        dg = dO.new_zeros(B, *dO.shape).index_copy(1, root.to(dev), dO[root].expand(B, -1, -1, -1))
-        for lidx, par in self._tree_levels[1:]:
-            lidx, par = lidx.to(dev), par.to(dev)
-            dg = dg.index_copy(1, lidx, dg[:, par] + k.rotations[:, par] @ (dO[lidx] - dO[par]))
-        c = dg - k.rotations @ dO  # (B, J, 3, S)
-        w = self.skin_weights[idx].to(dtype)  # (V, K)
-        sj = self.skin_joints[idx]
-        Rbar = torch.einsum("vk,bvkij->bvij", w, k.rotations[:, sj])
-        jv = Rbar @ D[idx] + torch.einsum("vk,bvkcs->bvcs", w, c[:, sj])
+        """d/d shape of vertices (B, V, 3, S) and joints (B, J, 3, S).
+
+        Rest vertices move by D_s, rest joints by dO_s (regressed); the joint positions'
+        derivative dg follows the same placement recursion as the positions, and a
+        vertex moves by sum_k w_k (R_k (D_s - dO_k) + dg_k).
+        """
+        D = self.shape_dirs[:S].to(dtype)  # (S, P, 3)
+        dO = self._regress(D)  # (S, J, 3)
+        B, J = k.rotations.shape[:2]
+        R_rot = k.rotations[:, self.rotating]  # global rotations of the rotating joints
+        R_rep = R_rot.repeat_interleave(S, 0) if B > 1 else R_rot.expand(S, -1, -1, -1)
+        dO_b = dO.repeat(B, 1, 1)  # (B*S, J, 3), batch-major
+        dg = kin.place_joints(R_rep, dO_b, dO_b[:, int(self.rotating[0])], self.skeleton_index)
+        dg = dg.reshape(B, S, J, 3).permute(0, 2, 3, 1)  # (B, J, 3, S)
+        c = dg - k.rotations @ dO.permute(1, 2, 0)  # (B, J, 3, S)
+        W = self._dense_weights(dtype)
+        W = W if idx.shape[0] == self.num_vertices else W[idx]  # (V, J)
+        Rbar = (W @ k.rotations.reshape(B, J, 9)).reshape(B, -1, 3, 3)
+        jv = Rbar @ D[:, idx].permute(1, 2, 0) + (W @ c.reshape(B, J, 3 * S)).reshape(B, -1, 3, S)
         return jv, dg
+
+
+def _skew(w: torch.Tensor) -> torch.Tensor:
+    """Cross-product matrices (..., 3, 3) of vectors (..., 3)."""
+    x, y, z = w.unbind(-1)
+    zero = torch.zeros_like(x)
+    return torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(*w.shape[:-1], 3, 3)
 
 
 def _broadcast(a: torch.Tensor, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
