@@ -131,7 +131,7 @@ def test_bad_ground_truth(tmp_path):
     gt = path / "ground_truth.npz"
     gt.write_bytes(gt.read_bytes()[:100])
     with pytest.raises(DataFileError, match="ground_truth.npz"):
-        Sequence(path).ground_truth
+        _ = Sequence(path).ground_truth
 
 
 def test_npy_npz_stacks(tmp_path):

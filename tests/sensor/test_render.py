@@ -58,7 +58,7 @@ def test_batched_equals_per_item_and_chunking(posed_bodies, bench_camera_320):
     V, F = posed_bodies
     full = render_depth(V, F, bench_camera_320)
     chunked = render_depth(V, F, bench_camera_320, chunk=3)
-    for a, b in zip(full, chunked):
+    for a, b in zip(full, chunked, strict=True):
         assert torch.equal(a, b)
     for i in (0, V.shape[0] - 1):
         single = render_depth(V[i], F, bench_camera_320)

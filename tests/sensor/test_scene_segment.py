@@ -28,6 +28,21 @@ def test_planes_closed_form(bench_camera_320):
     assert p.signed_distance(cam.backproject(depth)[floor]).abs().max() < 1e-9
 
 
+def test_scene_composites_nearest(mannequin, bench_camera_320):
+    V, F = mannequin
+    room = default_room(wall_y=1.0)
+    sc = render_scene(V, F, bench_camera_320, room)
+    planes, plane_labels = render_planes(bench_camera_320, room)
+    body = sc.body.depth
+    assert torch.equal(sc.body_mask, sc.labels == LABEL_BODY)
+    assert torch.equal(sc.depth[sc.body_mask], body[sc.body_mask])
+    assert (body[sc.body_mask] <= planes[sc.body_mask]).all()
+    rest = ~sc.body_mask
+    assert torch.equal(sc.depth[rest], planes[rest]) and torch.equal(sc.labels[rest], plane_labels[rest])
+    # The soles stand on z = 0, so almost no body surface lies behind the floor plane.
+    assert sc.body_mask.sum() > 3000 and ((body > 0) & ~sc.body_mask).sum() < 0.01 * sc.body_mask.sum()
+
+
 def body_scene(vertices, faces, camera, noise=False, seed=0):
     sc = render_scene(vertices, faces, camera, default_room(wall_y=1.0))
     if not noise:
