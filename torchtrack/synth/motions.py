@@ -1,0 +1,354 @@
+"""Procedural motion library: 31-DoF pose sequences for the benchmark's four difficulty classes.
+
+A motion is built from *primitives* (see :mod:`torchtrack.synth.primitives`, where
+every motion is documented): each writes keyframes into a :class:`KeyTrack`, the
+keyframes of a whole sequence are interpolated with a shape-preserving cubic
+(PCHIP: C1, never overshoots its keyframes, so every frame stays within the
+keyframes' range and hence within :func:`skeleton.dof_limits`), and the result
+is *grounded*: the pelvis height ``root_tz`` is set so that the lowest foot joint
+stands at its rest height above the floor (z = 0), plus an explicit ``lift``
+channel for jumps, and the pelvis is moved horizontally so that planted feet do
+not slide (``anchor_l``/``anchor_r`` channels, 0..1).
+
+Classes (paper Sect. IV-B): D1 easy (standing, slow arm raises, bending), D2
+simple arm and leg motions (waving, arm circles, leg raises, squats), D3 fast
+(kicking, jumping jack, punching, jumping), D4 very hard (sitting down on a box
+and standing up, walking in a circle, rotating in place, facing away). A seed
+varies amplitudes, speeds, pauses, sides and the order of the primitives, so
+take 1 and take 2 of a class differ.
+
+World frame: metres, +Z up, the person stands at the origin facing -Y (towards
+a camera at (0, -2.6, 1)); ``root_yaw = pi`` faces away. Frame rate 30 fps by
+default. Shapes: T frames, C channels (31 DoF + lift + two anchors).
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.interpolate import PchipInterpolator
+
+from ..body import skeleton as sk
+from ..errors import DataFileError, TorchtrackError
+from ..io_utils import load_npz_checked, save_npz_checked
+
+log = logging.getLogger(__name__)
+
+EXTRA_CHANNELS = ("lift", "anchor_l", "anchor_r")
+CHANNELS: tuple[str, ...] = sk.DOF_NAMES + EXTRA_CHANNELS
+_TRANSLATIONS = {"root_tx", "root_ty", "root_tz"}
+FOOT_JOINTS = ("foot_l", "ball_l", "foot_r", "ball_r")
+MOTION_FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Motion:
+    """A pose sequence: poses (T, 31) float32, fps, one label per frame (T,), lift (T,) metres.
+
+    ``lift`` is the height of the lowest foot joint above its grounded height (jumps):
+    :func:`ground_poses` re-grounds the poses for another body with it.
+    """
+
+    poses: torch.Tensor
+    fps: float
+    labels: tuple[str, ...]
+    lift: torch.Tensor
+    difficulty: str = ""
+    seed: int | None = None
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        T = self.poses.shape[0]
+        if self.poses.ndim != 2 or self.poses.shape[1] != sk.NUM_DOF:
+            raise TorchtrackError(f"motion poses must be (T, {sk.NUM_DOF}), got {tuple(self.poses.shape)}")
+        if len(self.labels) != T or tuple(self.lift.shape) != (T,):
+            raise TorchtrackError(f"motion of {T} frames has {len(self.labels)} labels, lift {tuple(self.lift.shape)}")
+
+    @property
+    def num_frames(self) -> int:
+        return self.poses.shape[0]
+
+    @property
+    def duration(self) -> float:
+        """Seconds covered by the frames (T / fps)."""
+        return self.num_frames / self.fps
+
+    def segments(self) -> list[tuple[str, int, int]]:
+        """Runs of equal labels as (label, start, stop) frame ranges (stop exclusive)."""
+        out: list[tuple[str, int, int]] = []
+        for t, lab in enumerate(self.labels):
+            if out and out[-1][0] == lab:
+                out[-1] = (lab, out[-1][1], t + 1)
+            else:
+                out.append((lab, t, t + 1))
+        return out
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write a ``.motion.npz`` file (pickle-free, checksummed)."""
+        return save_npz_checked(path, {
+            "format_version": np.array(MOTION_FORMAT_VERSION), "poses": self.poses.detach().cpu().float().numpy(),
+            "fps": np.array(float(self.fps)), "labels": np.array(self.labels, dtype=str),
+            "lift": self.lift.detach().cpu().float().numpy(), "difficulty": np.array(self.difficulty),
+            "seed": np.array(-1 if self.seed is None else int(self.seed)), "name": np.array(self.name)})
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> Motion:
+        a = load_npz_checked(path, {"poses": 2, "fps": 0, "labels": 1, "lift": 1}, what="motion file")
+        if int(a.get("format_version", -1)) != MOTION_FORMAT_VERSION:
+            raise DataFileError(path, f"motion file version {int(a.get('format_version', -1))}, "
+                                      f"this torchtrack reads {MOTION_FORMAT_VERSION}")
+        if a["poses"].shape[1:] != (sk.NUM_DOF,):
+            raise DataFileError(path, f"motion poses are {a['poses'].shape}, expected (T, {sk.NUM_DOF})")
+        seed = int(a["seed"])
+        return cls(torch.from_numpy(a["poses"].copy()), float(a["fps"]), tuple(str(s) for s in a["labels"]),
+                   torch.from_numpy(a["lift"].copy()), str(a["difficulty"]), None if seed < 0 else seed,
+                   str(a["name"]))
+
+
+# ---------------------------------------------------------------------------- keyframes
+class KeyTrack:
+    """Keyframes under construction: times (K,), channel values (K, C), labels (K,).
+
+    Angles are given in **degrees** to :meth:`key` (readability of the motion
+    scripts), translations and ``lift`` in metres, anchors in 0..1. ``root_yaw`` is
+    relative to :attr:`base_yaw`, which :meth:`settle_yaw` advances after full turns.
+    Every value is clipped into the DoF limits (with a small margin).
+    """
+
+    def __init__(self, neutral: np.ndarray, margin_deg: float = 0.5):
+        lo, hi = (t.double().numpy() for t in sk.dof_limits())
+        m = math.radians(margin_deg)
+        self.lo = np.concatenate([lo + m, [0.0, 0.0, 0.0]])
+        self.hi = np.concatenate([hi - m, [np.inf, 1.0, 1.0]])
+        self.neutral = np.clip(neutral.astype(np.float64), self.lo, self.hi)
+        self.times: list[float] = [0.0]
+        self.values: list[np.ndarray] = [self.neutral.copy()]
+        self.labels: list[str] = ["neutral"]
+        self.base_yaw = 0.0
+
+    @property
+    def now(self) -> float:
+        return self.times[-1]
+
+    @property
+    def last(self) -> np.ndarray:
+        return self.values[-1]
+
+    def _set(self, values: np.ndarray, changes: dict[str, float]) -> np.ndarray:
+        for name, v in changes.items():
+            k = CHANNELS.index(name)
+            if name == "root_yaw":
+                v = self.base_yaw + math.radians(v)
+            elif k < sk.NUM_DOF and name not in _TRANSLATIONS:
+                v = math.radians(v)
+            values[k] = v
+        return np.clip(values, self.lo, self.hi)
+
+    def key(self, dt: float, label: str, **changes: float) -> None:
+        """Append a keyframe ``dt`` seconds after the last one: the last values with ``changes``."""
+        if dt <= 0:
+            raise ValueError(f"keyframe spacing must be positive, got {dt}")
+        self.times.append(self.now + dt)
+        self.values.append(self._set(self.last.copy(), changes))
+        self.labels.append(label)
+
+    def home(self, dt: float, label: str, **changes: float) -> None:
+        """Append a keyframe of the neutral pose (at the current base yaw) with ``changes``."""
+        values = self.neutral.copy()
+        values[sk.dof_index("root_yaw")] = self.base_yaw
+        self.times.append(self.now + dt)
+        self.values.append(self._set(values, changes))
+        self.labels.append(label)
+
+    def hold(self, dt: float, label: str) -> None:
+        self.key(dt, label)
+
+    def neutral_value(self, name: str) -> float:
+        """The neutral pose's value of a channel, in the units :meth:`key` takes."""
+        v = float(self.neutral[CHANNELS.index(name)])
+        k = CHANNELS.index(name)
+        return math.degrees(v) if k < sk.NUM_DOF and name not in _TRANSLATIONS else v
+
+    def current(self, name: str) -> float:
+        """The last keyframe's value of a channel, in the units :meth:`key` takes."""
+        v = float(self.last[CHANNELS.index(name)])
+        if name == "root_yaw":
+            return math.degrees(v - self.base_yaw)
+        k = CHANNELS.index(name)
+        return math.degrees(v) if k < sk.NUM_DOF and name not in _TRANSLATIONS else v
+
+    def settle_yaw(self) -> None:
+        """After a primitive that turned by whole revolutions: make its end yaw the new base."""
+        yaw = float(self.last[sk.dof_index("root_yaw")])
+        self.base_yaw = 2 * math.pi * round(yaw / (2 * math.pi))
+
+    def sample(self, fps: float, num_frames: int) -> tuple[np.ndarray, tuple[str, ...]]:
+        """Channel values (T, C) at t = k / fps by PCHIP, and the label of each frame's key interval."""
+        times = np.asarray(self.times)
+        values = np.stack(self.values)
+        t = np.arange(num_frames) / fps
+        if t[-1] > times[-1] + 1e-9:
+            raise ValueError(f"keyframes end at {times[-1]:.2f} s, {num_frames} frames need {t[-1]:.2f} s")
+        channels = PchipInterpolator(times, values, axis=0)(t)
+        k = np.clip(np.searchsorted(times, t, side="left"), 0, len(times) - 1)
+        return channels, tuple(self.labels[i] for i in k)
+
+
+# ---------------------------------------------------------------------------- grounding
+def posed_joints(model, rest_vertices: torch.Tensor, poses: torch.Tensor, chunk: int = 1024,
+                 rest_joints: torch.Tensor | None = None):
+    """Joints (T, 51, 3) and global joint rotations (T, 51, 3, 3) of rest vertices (P, 3) posed by (T, 31).
+
+    Joints-only forward kinematics (no skinning), from the rest joints the model regresses
+    (or ``rest_joints`` (1, 51, 3) when given).
+    """
+    if rest_joints is None:
+        rest_joints = model.rest_joints(rest_vertices.to(model.template)[None])
+    joints, rots = [], []
+    for i in range(0, poses.shape[0], chunk):
+        q = poses[i:i + chunk].to(model.template)
+        k = model._kinematics(rest_joints.expand(q.shape[0], -1, -1), q)[0]
+        joints.append(k.positions)
+        rots.append(k.rotations)
+    return torch.cat(joints), torch.cat(rots)
+
+
+def ground_height(model, rest_vertices: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
+    """root_tz (T,) that puts the lowest foot joint of each pose (T, 31) at its rest height above z = 0.
+
+    A foot joint's rest height is its rest z minus the rest mesh's lowest z (the sole),
+    so the grounded rest pose stands with its soles on the floor.
+    """
+    q = poses.clone()
+    q[:, 2] = 0.0
+    joints, _ = posed_joints(model, rest_vertices, q)
+    rest = model.rest_joints(rest_vertices.to(model.template)[None])[0]
+    idx = [sk.JOINT_NAMES.index(n) for n in FOOT_JOINTS]
+    floor = rest_vertices[:, 2].min().to(rest)
+    clearance = joints[:, idx, 2] - (rest[idx, 2] - floor)
+    return -clearance.min(dim=1).values.to(poses)
+
+
+def ground_poses(model, rest_vertices: torch.Tensor, poses: torch.Tensor, lift: torch.Tensor) -> torch.Tensor:
+    """Poses (T, 31) with root_tz re-grounded for the body ``rest_vertices`` (P, 3), plus ``lift`` (T,)."""
+    out = poses.clone()
+    out[:, 2] = ground_height(model, rest_vertices, poses) + lift.to(poses)
+    return out
+
+
+def lift_of(model, rest_vertices: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
+    """Height (T,) of each pose (T, 31) above its grounded height (negative: feet below the floor)."""
+    return poses[:, 2] - ground_height(model, rest_vertices, poses)
+
+
+def _foot_points(joints: torch.Tensor) -> torch.Tensor:
+    """Per side, the midpoint of ankle and ball joints (T, 2, 3) (left, right)."""
+    ix = lambda n: sk.JOINT_NAMES.index(n)
+    left = 0.5 * (joints[:, ix("foot_l")] + joints[:, ix("ball_l")])
+    right = 0.5 * (joints[:, ix("foot_r")] + joints[:, ix("ball_r")])
+    return torch.stack([left, right], 1)
+
+
+def anchor_feet(model, rest_vertices: torch.Tensor, poses: torch.Tensor, anchors: torch.Tensor,
+                neutral: torch.Tensor | None = None) -> torch.Tensor:
+    """Shift the pelvis horizontally so that anchored feet stay where the neutral stance puts them.
+
+    anchors (T, 2) weights of the left and right foot (sum <= 1): the root moves by
+    ``sum_s w_s (g_s - f_s)`` where f_s is foot s of the pose and g_s that of the
+    neutral stance ``neutral`` (31,) (default zeros) with the frame's root_tx, root_ty
+    and root_yaw. Returns poses (T, 31).
+    """
+    ref = torch.zeros_like(poses) if neutral is None else neutral.to(poses).expand_as(poses).clone()
+    ref[:, [0, 1, 3]] = poses[:, [0, 1, 3]]
+    f = _foot_points(posed_joints(model, rest_vertices, poses)[0])
+    g = _foot_points(posed_joints(model, rest_vertices, ref)[0])
+    delta = (anchors.to(f)[..., None] * (g - f)).sum(1)
+    out = poses.clone()
+    out[:, :2] += delta[:, :2].to(poses)
+    return out
+
+
+# ---------------------------------------------------------------------------- generation
+@functools.lru_cache(maxsize=1)
+def _default_model():
+    from ..body import BodyModel
+    return BodyModel.load()
+
+
+@dataclass(frozen=True)
+class MotionClass:
+    """A difficulty class: name ("D1".."D4"), description, names of its primitives."""
+
+    name: str
+    description: str
+    primitives: tuple[str, ...] = field(default_factory=tuple)
+
+
+def _classes() -> dict[str, MotionClass]:
+    from .primitives import CLASS_DESCRIPTIONS, CLASS_PRIMITIVES
+    return {d: MotionClass(d, CLASS_DESCRIPTIONS[d], tuple(p)) for d, p in CLASS_PRIMITIVES.items()}
+
+
+MOTION_CLASSES: dict[str, MotionClass] = _classes()
+
+
+def generate_motion(difficulty: str, seconds: float, seed: int, fps: float = 30.0, model=None,
+                    rest_vertices: torch.Tensor | None = None, primitives=None) -> Motion:
+    """A procedural motion of class ``difficulty`` ("D1".."D4"), ``seconds`` long, at ``fps``.
+
+    Deterministic per ``(difficulty, seconds, seed, fps)``. ``primitives`` restricts the
+    class's primitives to the named ones (e.g. ``("walk_circle",)``). Grounding and foot anchoring use
+    ``rest_vertices`` (P, 3) (default: the model's mean body); :func:`ground_poses`
+    re-grounds the result for another body. Returns :class:`Motion` with poses (T, 31),
+    T = round(seconds * fps).
+    """
+    from .primitives import build_keytrack
+
+    if difficulty not in MOTION_CLASSES:
+        raise TorchtrackError(f"unknown difficulty {difficulty!r}; choose one of {', '.join(MOTION_CLASSES)}")
+    if not seconds > 0 or not fps > 0:
+        raise TorchtrackError(f"seconds and fps must be positive, got {seconds}, {fps}")
+    T = max(1, round(seconds * fps))
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(difficulty[1:])]))
+    if primitives is not None:
+        unknown = set(primitives) - set(MOTION_CLASSES[difficulty].primitives)
+        if unknown or not primitives:
+            raise TorchtrackError(f"class {difficulty} has primitives {', '.join(MOTION_CLASSES[difficulty].primitives)}; "
+                                  f"got {', '.join(sorted(unknown)) or 'none'}")
+    track = build_keytrack(difficulty, T / fps, rng, primitives)
+    channels, labels = track.sample(fps, T)
+    model = _default_model() if model is None else model
+    rest = model.template if rest_vertices is None else rest_vertices
+    ch = torch.as_tensor(channels, dtype=torch.float32)
+    poses, lift, anchors = ch[:, :sk.NUM_DOF], ch[:, sk.NUM_DOF], ch[:, sk.NUM_DOF + 1:]
+    with torch.no_grad():
+        neutral = torch.as_tensor(track.neutral[:sk.NUM_DOF], dtype=torch.float32)
+        poses = anchor_feet(model, rest, poses, anchors, neutral)
+        poses = ground_poses(model, rest, poses, lift)
+    lo, hi = sk.dof_limits()
+    poses = torch.maximum(torch.minimum(poses, hi), lo)
+    return Motion(poses.contiguous(), float(fps), labels, lift.contiguous(), difficulty, int(seed),
+                  f"{difficulty}_s{seed}")
+
+
+def take_seed(seed: int, take: int, difficulty: str) -> int:
+    """The seed of take ``take`` of a class (distinct per take and class)."""
+    ss = np.random.SeedSequence([int(seed), int(take), int(difficulty[1:]), 7919])
+    return int(ss.generate_state(1)[0] & 0x7FFFFFFF)
+
+
+def motion_library(take: int, seconds_per_class: float = 20.0, seed: int = 0, fps: float = 30.0,
+                   model=None) -> dict[str, Motion]:
+    """One motion per class for take ``take`` (1 = database, 2 = evaluation in the paper's split)."""
+    out = {}
+    for d in MOTION_CLASSES:
+        m = generate_motion(d, seconds_per_class, take_seed(seed, take, d), fps, model)
+        out[d] = Motion(m.poses, m.fps, m.labels, m.lift, d, m.seed, f"{d}_take{take}")
+    return out
