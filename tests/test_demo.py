@@ -1,0 +1,40 @@
+"""The demo's quick mode writes a complete report with plausible, finite numbers."""
+
+import json
+import math
+
+import pytest
+
+from torchtrack.cli import main
+
+EXPECTED_FILES = ["summary.md", "summary.json", "calibration_front.png", "calibration_back.png",
+                  "actor.actor.npz", "fitted_mesh.ply", "shape_error.png", "personalised.db.npz",
+                  "overlay_strip.png", "surface_error_curves.png", "joint_error_curves.png"]
+
+
+@pytest.fixture(scope="module")
+def demo_report(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    assert main(["demo", "--quick", "--out", str(out)]) == 0
+    return out
+
+
+def test_demo_writes_every_file(demo_report):
+    summary = json.loads((demo_report / "summary.json").read_text())
+    for name in EXPECTED_FILES + summary["files"]:
+        path = demo_report / name
+        assert path.is_file() and path.stat().st_size > 0, name
+    assert len([f for f in summary["files"] if f.startswith("distance_map_")]) == 3
+
+
+def test_demo_numbers_are_finite_and_plausible(demo_report):
+    n = json.loads((demo_report / "summary.json").read_text())["numbers"]
+    assert all(math.isfinite(v) for v in n.values()), n
+    # ranges measured by the benchmark scripts (see README), with head-room for the quick mode
+    assert 0 < n["shape_error_mm"] < 20
+    assert n["shape_floor_13_mm"] < n["shape_error_mm"] + 1e-6
+    assert 0 < n["ours_joint_error_mm"] < 120 and 0 < n["baseline_joint_error_mm"] < 200
+    assert 0 < n["ours_surface_error_mm"] < 100
+    assert n["ours_fps"] > 0 and n["db_personalised_build_s"] > 0
+    text = (demo_report / "summary.md").read_text()
+    assert f"{n['ours_joint_error_mm']:.1f} mm" in text
