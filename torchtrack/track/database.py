@@ -1,0 +1,477 @@
+"""Per-actor pose database (Baak et al. 2011, personalised as in Helten et al. 2013).
+
+Build steps (:meth:`PoseDatabase.build`):
+
+1. Pose candidates (:func:`candidate_poses`): take 1 of the synthetic motion library
+   over all difficulty classes, optional BVH motions, their left/right mirror
+   images, then poses from a sampler that fills gaps (perturbed motion poses and
+   random poses inside the joint limits, biased towards a neutral stance).
+2. Thinning (:func:`thin_poses`): greedy, in priority order (motion poses first), a
+   candidate is kept only if no kept pose lies within ``min_distance`` (RMS over nine
+   joints of the mean body: head, elbows, hands, knees, toes; positions relative to
+   the pelvis' horizontal position, in the feature frame). Sampler rounds continue
+   until ``size`` poses are kept. The pose set does not depend on the actor, so
+   the personalised and the mean-body databases hold the same poses.
+3. Grounding for the actor (pelvis height so that the lowest foot joint stands at
+   its rest height above z = 0, plus the motion's jump ``lift``), then features of
+   the actor's own rest mesh (:mod:`.features`), in chunks, on any device.
+4. A faiss index over the features (:mod:`.index`).
+
+The file (``.posedb.npz``, pickle-free, checksummed) stores poses, features and
+frame data; loading refuses a database made for another actor (name and rest-mesh
+checksum), another body model or another feature version.
+
+Shapes: N poses, D feature dimension, Q queries, k neighbours, V label variants.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import NamedTuple, Sequence
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from ..body import skeleton as sk
+from ..errors import DataFileError, TorchtrackError
+from ..io_utils import load_npz_checked, save_npz_checked
+from . import features as ft
+from .index import FeatureIndex
+
+log = logging.getLogger(__name__)
+
+DB_FORMAT_VERSION = 1
+THIN_JOINTS = ("head", "lowerarm_l", "lowerarm_r", "middle_01_l", "middle_01_r", "calf_l", "calf_r",
+               "ball_l", "ball_r")
+FOOT_JOINTS = ("foot_l", "ball_l", "foot_r", "ball_r")
+
+
+class PoseLookup(NamedTuple):
+    """indices (Q, k) int64 database rows; distances (Q, k) Euclidean feature distances
+    (metres, ascending); poses (Q, k, 31); variant (Q, k) index of the label permutation
+    that matched (0 when none were given)."""
+
+    indices: torch.Tensor
+    distances: torch.Tensor
+    poses: torch.Tensor
+    variant: torch.Tensor
+
+
+class PoseSet(NamedTuple):
+    """Candidate poses (N, 31), jump lift (N,) metres, source tag (N,) int8 (0 motion, 1 mirrored, 2 sampled)."""
+
+    poses: torch.Tensor
+    lift: torch.Tensor
+    source: torch.Tensor
+
+
+def rest_checksum(rest_vertices: torch.Tensor) -> str:
+    """SHA-256 of the float32 rest vertices (P, 3): identifies an actor's body."""
+    a = np.ascontiguousarray(rest_vertices.detach().cpu().numpy(), dtype=np.float32)
+    return hashlib.sha256(a.tobytes()).hexdigest()
+
+
+# ---------------------------------------------------------------------------- pose sources
+_MIRROR_NEGATE = ("root_tx", "root_yaw", "root_roll", "spine_lateral", "spine_twist", "head_turn",
+                  "shoulder_l_twist", "shoulder_r_twist")
+
+
+def mirror_poses(poses: torch.Tensor) -> torch.Tensor:
+    """Left/right mirror images (N, 31) of poses (N, 31) about the body's sagittal plane (x = 0).
+
+    Left and right limb DoF swap; rotations about axes lying in the mirror plane flip
+    sign (yaw, roll, lateral bend, twists, head turn) and so does the arm twist (about
+    the bone, whose mirror image is the other bone reversed). Exact for a symmetric
+    skeleton; the model's is symmetric to about a millimetre.
+    """
+    names = sk.DOF_NAMES
+    perm = [names.index(n.replace("_l_", "_X_").replace("_r_", "_l_").replace("_X_", "_r_")) for n in names]
+    out = poses[:, perm].clone()
+    for n in _MIRROR_NEGATE:
+        out[:, names.index(n)] = -out[:, names.index(n)]
+    return out
+
+
+def sample_poses(n: int, generator: torch.Generator, base: torch.Tensor | None = None,
+                 perturb_fraction: float = 0.5, perturb_deg: float = 12.0) -> torch.Tensor:
+    """Random poses (n, 31) inside the joint limits (translations 0, feet not yet grounded).
+
+    A ``perturb_fraction`` of them perturbs random ``base`` poses (M, 31) by normal noise of
+    ``perturb_deg`` degrees per DoF; the others draw every angle from a normal around zero (the
+    A-pose) with a third of the DoF's range as spread, clipped into the limits, and
+    a heading that faces the camera within about 35 degrees (70 %) or is uniform.
+    """
+    lo, hi = sk.dof_limits(dtype=torch.float64)
+    lo, hi = lo.clone(), hi.clone()
+    lo[:4], hi[:4] = 0.0, 0.0
+    span = (hi - lo).clamp(max=math.pi)
+    g = generator
+    q = torch.randn(n, sk.NUM_DOF, generator=g, dtype=torch.float64) * span / 3
+    q[:, 4:6] *= 0.35  # pelvis pitch and roll: people rarely lean far
+    yaw = torch.randn(n, generator=g, dtype=torch.float64) * math.radians(35)
+    uniform = torch.rand(n, generator=g, dtype=torch.float64) < 0.3
+    q[:, 3] = torch.where(uniform, (torch.rand(n, generator=g, dtype=torch.float64) * 2 - 1) * math.pi, yaw)
+    if base is not None and base.shape[0] > 0 and perturb_fraction > 0:
+        m = int(round(n * perturb_fraction))
+        pick = torch.randint(0, base.shape[0], (m,), generator=g)
+        noise = torch.randn(m, sk.NUM_DOF, generator=g, dtype=torch.float64) * math.radians(perturb_deg)
+        noise[:, :3] = 0.0
+        q[:m] = base[pick].double() + noise
+    lo[3], hi[3] = -math.inf, math.inf
+    out = torch.maximum(torch.minimum(q, hi), lo)
+    out[:, :3] = 0.0
+    return out.float()
+
+
+def library_poses(take: int = 1, seconds_per_class: float = 180.0, seed: int = 0, model=None) -> PoseSet:
+    """Poses of take ``take`` of the synthetic motion library, all difficulty classes."""
+    from ..synth.motions import motion_library
+
+    lib = motion_library(take, seconds_per_class=seconds_per_class, seed=seed, model=model)
+    poses = torch.cat([m.poses for m in lib.values()])
+    lift = torch.cat([m.lift for m in lib.values()])
+    return PoseSet(poses.float(), lift.float(), torch.zeros(poses.shape[0], dtype=torch.int8))
+
+
+def bvh_poses(paths: Sequence[str | os.PathLike], model) -> PoseSet:
+    """Poses of BVH files, retargeted onto the mean body by the synth BVH importer (30 fps)."""
+    from ..synth.bvh import load_bvh
+
+    motions = [load_bvh(p, model=model) for p in paths]
+    if not motions:
+        return PoseSet(torch.zeros(0, sk.NUM_DOF), torch.zeros(0), torch.zeros(0, dtype=torch.int8))
+    q = torch.cat([m.poses.float() for m in motions])
+    lift = torch.cat([m.lift.float() for m in motions])
+    return PoseSet(q, lift, torch.zeros(q.shape[0], dtype=torch.int8))
+
+
+def _foot_clearance(model, joints0: torch.Tensor, floor: torch.Tensor, q: torch.Tensor):
+    """Joint positions (n, J, 3) of poses q (n, 31) with root_tz = 0, and the height (n,)
+    of the lowest foot joint above its rest height over the floor."""
+    q = q.clone()
+    q[:, 2] = 0.0
+    p = ft.actor_kinematics(model, joints0, q).positions
+    idx = [sk.JOINT_NAMES.index(n) for n in FOOT_JOINTS]
+    return p, (p[:, idx, 2] - (joints0[0, idx, 2] - floor)).min(1).values
+
+
+def ground_height(model, rest_vertices: torch.Tensor, poses: torch.Tensor, chunk: int = 16384) -> torch.Tensor:
+    """root_tz (N,) putting the lowest foot joint of each pose (N, 31) at its rest height
+    above z = 0 for the body ``rest_vertices`` (P, 3) (joints-only FK; the same rule as
+    the synth motion library's grounding)."""
+    rest = rest_vertices.to(model.template)[None]
+    joints0 = model.rest_joints(rest)
+    floor = rest[0, :, 2].min()
+    out = [-_foot_clearance(model, joints0, floor, poses[i:i + chunk].to(model.template))[1]
+           for i in range(0, poses.shape[0], chunk)]
+    return torch.cat(out).to(poses) if out else poses.new_zeros(0)
+
+
+def ground_and_describe(model, poses: torch.Tensor, lift: torch.Tensor, frame: str,
+                        chunk: int = 16384) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean-body grounding and thinning descriptors of poses (N, 31) with jump lift (N,).
+
+    Returns (root_tz (N,), descriptors (N, 27)): nine mean-body joints (:data:`THIN_JOINTS`)
+    relative to the pelvis' horizontal position, in the feature frame, divided by 3 so
+    that the Euclidean distance of two descriptors is their RMS joint distance.
+    """
+    joints0 = model.joint_template[None]
+    floor = model.template[:, 2].min()
+    idx = [sk.JOINT_NAMES.index(n) for n in THIN_JOINTS]
+    tzs, descs = [], []
+    for i in range(0, poses.shape[0], chunk):
+        q = poses[i:i + chunk].to(model.template)
+        p, clearance = _foot_clearance(model, joints0, floor, q)
+        tz = lift[i:i + chunk].to(p) - clearance
+        origin = torch.stack([p[:, 0, 0], p[:, 0, 1], -tz], 1)  # subtracting -tz adds the grounding
+        yaw = q[:, 3] if frame == "root" else torch.zeros_like(q[:, 3])
+        tzs.append(tz)
+        descs.append(ft.to_frame(p[:, idx], origin, yaw).reshape(q.shape[0], -1) / 3.0)
+    if not descs:
+        return poses.new_zeros(0), poses.new_zeros(0, 3 * len(THIN_JOINTS))
+    return torch.cat(tzs).cpu(), torch.cat(descs).cpu()
+
+
+def thin_poses(descriptors: torch.Tensor, min_distance: float, kept: torch.Tensor | None = None,
+               limit: int | None = None, chunk: int = 2048) -> torch.Tensor:
+    """Greedy thinning in row order: indices (M,) of the rows of descriptors (N, d) kept.
+
+    A row is kept when no kept descriptor (earlier rows, and ``kept`` (K, d) from
+    earlier rounds) lies within ``min_distance``. Inside a chunk a row conflicting
+    with any earlier row of the chunk is dropped (a slightly stricter rule that
+    vectorises). Large sets search the kept rows with an inverted-file index (a few
+    of its cells are probed), so a rare near neighbour can be missed. Stops after
+    ``limit`` kept rows.
+    """
+    kept = descriptors.new_zeros(0, descriptors.shape[1]) if kept is None else kept
+    index = FeatureIndex.empty_for(torch.cat([kept, descriptors]))
+    if kept.shape[0]:
+        index.add(kept)
+    keep_rows: list[torch.Tensor] = []
+    r2, total = min_distance ** 2, 0
+    for i in range(0, descriptors.shape[0], chunk):
+        x = descriptors[i:i + chunk].float()
+        ok = torch.ones(x.shape[0], dtype=torch.bool)
+        if index.size:
+            ok &= index.search(x, 1).sq_distances[:, 0] >= r2
+        close = torch.tril(torch.cdist(x, x) ** 2 < r2, diagonal=-1) & ok[None, :]
+        ok &= ~close.any(1)
+        rows = torch.nonzero(ok).squeeze(1)
+        if limit is not None:
+            rows = rows[:max(0, limit - total)]
+        if rows.numel():
+            keep_rows.append(rows + i)
+            index.add(x[rows])
+            total += rows.numel()
+        if limit is not None and total >= limit:
+            break
+    return torch.cat(keep_rows) if keep_rows else torch.zeros(0, dtype=torch.long)
+
+
+def candidate_poses(model, size: int, seed: int = 0, frame: str = "view", library: PoseSet | None = None,
+                    extra: PoseSet | None = None, min_distance: float = 0.01, mirror: bool = True,
+                    max_rounds: int = 12, perturb_fraction: float = 0.5, perturb_deg: float = 12.0,
+                    progress: bool = True) -> PoseSet:
+    """The thinned pose set of ``size`` poses (fewer, with a warning, if the sampler cannot
+    fill it): library and ``extra`` poses in random order, then their mirror images,
+    then sampler rounds. Poses are grounded on the mean body (root_tz)."""
+    g = torch.Generator().manual_seed(int(seed))
+    parts = [p for p in (library, extra) if p is not None and p.poses.shape[0]]
+    if parts:
+        pool = PoseSet(*(torch.cat(t) for t in zip(*parts)))
+        pool = PoseSet(*(t[torch.randperm(pool.poses.shape[0], generator=g)] for t in pool))
+        if mirror:
+            pool = PoseSet(*(torch.cat(t) for t in zip(pool, PoseSet(mirror_poses(pool.poses), pool.lift,
+                                                                      torch.ones_like(pool.source)))))
+    else:
+        pool = PoseSet(torch.zeros(0, sk.NUM_DOF), torch.zeros(0), torch.zeros(0, dtype=torch.int8))
+    base = pool.poses
+    bar = tqdm(total=size, desc="pose set", disable=not progress, leave=False)
+    chosen, kept_desc, rounds = [], torch.zeros(0, 3 * len(THIN_JOINTS)), 0
+    while kept_desc.shape[0] < size and rounds <= max_rounds:
+        if rounds > 0:  # sampler rounds fill what the motions leave
+            need = size - kept_desc.shape[0]
+            q = sample_poses(max(need + need // 4, 2048), g, base=base if base.shape[0] else None,
+                             perturb_fraction=perturb_fraction, perturb_deg=perturb_deg)
+            pool = PoseSet(q, torch.zeros(q.shape[0]), torch.full((q.shape[0],), 2, dtype=torch.int8))
+        tz, desc = ground_and_describe(model, pool.poses, pool.lift, frame)
+        keep = thin_poses(desc, min_distance, kept=kept_desc, limit=size - kept_desc.shape[0])
+        sel = PoseSet(*(t[keep] for t in pool))
+        sel.poses[:, 2] = tz[keep]
+        chosen.append(sel)
+        kept_desc = torch.cat([kept_desc, desc[keep]])
+        bar.update(int(keep.numel()))
+        rounds += 1
+    bar.close()
+    if kept_desc.shape[0] < size:
+        log.warning("pose set: only %d of %d poses at min_distance %.3f m", kept_desc.shape[0], size, min_distance)
+    return PoseSet(*(torch.cat(t) for t in zip(*chosen)))
+
+
+# ---------------------------------------------------------------------------- database
+@dataclass
+class PoseDatabase:
+    """Poses (N, 31) for one actor, their features (N, D) and the faiss index.
+
+    origins (N, 3) and frame_yaw (N,) are each pose's feature frame in the world
+    (see :mod:`.features`); vertex_ids (5,) the feature vertices; weights (5,).
+    """
+
+    poses: torch.Tensor
+    features: torch.Tensor
+    origins: torch.Tensor
+    frame_yaw: torch.Tensor
+    lift: torch.Tensor
+    source: torch.Tensor
+    vertex_ids: torch.Tensor
+    weights: torch.Tensor
+    rest_root: torch.Tensor
+    actor_name: str
+    actor_checksum: str
+    model_checksum: str
+    frame: str = "view"
+    index_kind: str = "flat"
+    config: dict = field(default_factory=dict)
+    index: FeatureIndex | None = None
+
+    @property
+    def size(self) -> int:
+        return self.poses.shape[0]
+
+    # ------------------------------------------------------------------ build
+    @classmethod
+    def build(cls, model, actor, poses: PoseSet | torch.Tensor | None = None, size: int = 50_000, seed: int = 0,
+              device: str | torch.device = "cpu", frame: str = "view", index: str = "hnsw",
+              bvh: Sequence[str | os.PathLike] = (), min_distance: float = 0.01, library_seconds: float = 180.0,
+              chunk: int = 8192, progress: bool = True) -> "PoseDatabase":
+        """Build the database of ``actor`` (its rest_vertices (P, 3)).
+
+        ``poses``: a ready pose set (PoseSet, or poses (N, 31) used as given, no
+        thinning); default: :func:`candidate_poses` from the motion library (take 1,
+        ``library_seconds`` per class), ``bvh`` files and the sampler. ``index``: "hnsw"
+        (default; measured 20x faster lookups than "flat" at recall 0.996-0.999 for k <= 32
+        and 50,000 poses, for 1-8 s more build time) or "flat" (exact).
+        """
+        if frame not in ft.FRAMES:
+            raise TorchtrackError(f"frame must be one of {ft.FRAMES}, got {frame!r}")
+        t0 = time.perf_counter()
+        if poses is None:
+            lib = library_poses(1, library_seconds, seed, model)
+            extra = bvh_poses(bvh, model) if bvh else None
+            poses = candidate_poses(model, size, seed, frame, lib, extra, min_distance, progress=progress)
+        elif isinstance(poses, torch.Tensor):
+            n = poses.shape[0]
+            poses = PoseSet(poses.float(), torch.zeros(n), torch.zeros(n, dtype=torch.int8))
+        t1 = time.perf_counter()
+        db = cls.from_poses(model, actor, poses, device=device, frame=frame, index=index, chunk=chunk,
+                            progress=progress)
+        db.config.update(size=int(size), seed=int(seed), min_distance=float(min_distance),
+                         library_seconds=float(library_seconds), bvh=[str(p) for p in bvh],
+                         pose_set_s=round(t1 - t0, 3), features_s=round(time.perf_counter() - t1, 3))
+        return db
+
+    @classmethod
+    def from_poses(cls, model, actor, poses: PoseSet, device="cpu", frame: str = "view", index: str = "hnsw",
+                   chunk: int = 8192, weights: torch.Tensor | None = None, vertex_ids: torch.Tensor | None = None,
+                   progress: bool = True) -> "PoseDatabase":
+        """Ground the pose set for the actor and compute its features (chunked, on ``device``).
+
+        ``weights`` (5,) scale the effectors' coordinates; ``vertex_ids`` (5,) override the
+        feature vertices (default :func:`features.feature_vertex_ids`)."""
+        dev = torch.device(device)
+        m = model if model.template.device == dev else copy.deepcopy(model).to(dev)
+        rest = actor.rest_vertices.to(device=dev, dtype=torch.float32)
+        ids = ft.feature_vertex_ids(m) if vertex_ids is None else vertex_ids.to(dev)
+        w = torch.ones(5) if weights is None else weights.float().cpu()
+        q_all = poses.poses.float()
+        foot = [sk.JOINT_NAMES.index(n) for n in FOOT_JOINTS]
+        foot_rest = m.rest_joints(rest[None])[0, foot, 2] - rest[:, 2].min()
+        out_q, out_f, out_o, out_y = [], [], [], []
+        for i in tqdm(range(0, q_all.shape[0], chunk), desc=f"features {actor.name}", disable=not progress,
+                      leave=False):
+            q = q_all[i:i + chunk].to(dev).clone()
+            q[:, 2] = 0.0
+            pts, joints = ft.posed_effectors(m, rest[None], q, ids)
+            # Grounding: translation moves every joint and vertex alike, so one FK pass serves both.
+            q[:, 2] = poses.lift[i:i + chunk].to(dev) - (joints[:, foot, 2] - foot_rest).min(1).values
+            pts = pts + torch.cat([torch.zeros_like(q[:, :2]), q[:, 2:3]], 1)[:, None]
+            yaw = q[:, 3] if frame == "root" else torch.zeros_like(q[:, 3])
+            fs = ft.features_from_points(pts, yaw, w.to(dev))
+            out_q.append(q.cpu())
+            out_f.append(fs.features.cpu())
+            out_o.append(fs.origin.cpu())
+            out_y.append(fs.yaw.cpu())
+        rest_root = m.rest_joints(rest[None])[0, 0].cpu()
+        db = cls(torch.cat(out_q), torch.cat(out_f).contiguous(), torch.cat(out_o), torch.cat(out_y),
+                 poses.lift.float(), poses.source, ids.cpu(), w, rest_root, actor.name,
+                 rest_checksum(actor.rest_vertices), model.model_checksum, frame, index,
+                 {"feature_version": ft.FEATURE_VERSION})
+        db.index = FeatureIndex.build(db.features, index)
+        return db
+
+    # ------------------------------------------------------------------ files
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the database file (npz, no pickle, checksummed, atomic)."""
+        arrays = {
+            "format_version": np.array(DB_FORMAT_VERSION), "feature_version": np.array(ft.FEATURE_VERSION),
+            "poses": self.poses.numpy().astype(np.float32), "features": self.features.numpy().astype(np.float32),
+            "origins": self.origins.numpy().astype(np.float32), "frame_yaw": self.frame_yaw.numpy().astype(np.float32),
+            "lift": self.lift.numpy().astype(np.float32), "source": self.source.numpy().astype(np.int8),
+            "vertex_ids": self.vertex_ids.numpy().astype(np.int64), "weights": self.weights.numpy().astype(np.float32),
+            "rest_root": self.rest_root.numpy().astype(np.float32), "actor_name": np.array(self.actor_name),
+            "actor_checksum": np.array(self.actor_checksum), "model_checksum": np.array(self.model_checksum),
+            "frame": np.array(self.frame), "index_kind": np.array(self.index_kind),
+            "config_json": np.array(json.dumps(self.config, sort_keys=True)),
+        }
+        if self.index is not None and self.index_kind != "flat":
+            arrays["index_bytes"] = self.index.to_bytes()
+        return save_npz_checked(path, arrays)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, model, actor) -> "PoseDatabase":
+        """Load a database file, refusing one made for another actor, model or feature version."""
+        a = load_npz_checked(path, {"poses": 2, "features": 2, "format_version": 0}, what="pose database")
+        if int(a["format_version"]) != DB_FORMAT_VERSION:
+            raise DataFileError(path, f"pose database format {int(a['format_version'])}, "
+                                      f"this torchtrack reads {DB_FORMAT_VERSION}")
+        if int(a["feature_version"]) != ft.FEATURE_VERSION:
+            raise DataFileError(path, f"pose database has feature version {int(a['feature_version'])}, "
+                                      f"this torchtrack computes version {ft.FEATURE_VERSION}: rebuild it "
+                                      "with `torchtrack build-db`")
+        if str(a["model_checksum"]) != model.model_checksum:
+            raise DataFileError(path, f"pose database was built with another body model "
+                                      f"({str(a['model_checksum'])[:12]}..., loaded model "
+                                      f"{model.model_checksum[:12]}...): rebuild it")
+        name, checksum = str(a["actor_name"]), str(a["actor_checksum"])
+        if name != actor.name or checksum != rest_checksum(actor.rest_vertices):
+            why = "name" if name != actor.name else "body (rest-mesh checksum)"
+            raise DataFileError(path, f"pose database was built for actor {name!r} "
+                                      f"({checksum[:12]}...), not for actor {actor.name!r}: the {why} differs; "
+                                      "build one for this actor with `torchtrack build-db`")
+        t = lambda k: torch.from_numpy(a[k].copy())  # noqa: E731
+        db = cls(t("poses"), t("features"), t("origins"), t("frame_yaw"), t("lift"), t("source"), t("vertex_ids"),
+                 t("weights"), t("rest_root"), name, checksum, str(a["model_checksum"]), str(a["frame"]),
+                 str(a["index_kind"]), json.loads(str(a["config_json"])))
+        if "index_bytes" in a:
+            db.index = FeatureIndex.from_bytes(a["index_bytes"], db.index_kind)
+        else:
+            db.index = FeatureIndex.build(db.features, db.index_kind)
+        return db
+
+    # ------------------------------------------------------------------ queries
+    def query(self, features: torch.Tensor, k: int = 16) -> PoseLookup:
+        """k nearest database poses of query features (Q, D); poses as stored (database frame)."""
+        if self.index is None:
+            self.index = FeatureIndex.build(self.features, self.index_kind)
+        nb = self.index.search(features, min(k, self.size))
+        idx = nb.indices.cpu()
+        return PoseLookup(idx, nb.sq_distances.cpu().clamp(min=0).sqrt(), self.poses[idx.clamp(min=0)],
+                          torch.zeros_like(idx))
+
+    def query_points(self, points: torch.Tensor, yaw: torch.Tensor | float, k: int = 16,
+                     permutations: torch.Tensor | None = None, place: bool = True) -> PoseLookup:
+        """Look up labelled effector points (Q, 5, 3) (world frame, :data:`EFFECTOR_LABELS`
+        order) seen in a frame of heading ``yaw`` (Q,) or a float (see :mod:`.features`).
+
+        ``permutations`` (V, 5) queries every relabelling ``points[:, perm]`` too (e.g.
+        :func:`features.side_swap_permutations`) and keeps the k best distinct poses.
+        With ``place`` the poses are moved into the query's frame (its origin and
+        heading), so they overlay the observed body.
+        """
+        Q = points.shape[0]
+        perms = torch.arange(5)[None] if permutations is None else permutations.cpu()
+        V = perms.shape[0]
+        pts = points.float().cpu()[:, perms].reshape(Q * V, 5, 3)
+        yaw_t = torch.as_tensor(yaw, dtype=torch.float32).expand(Q)
+        fs = ft.features_from_points(pts, yaw_t.repeat_interleave(V), self.weights)
+        kk = min(k, self.size)
+        raw = self.query(fs.features, kk)
+        idx, dist, var = _merge_variants(raw.indices.reshape(Q, V * kk), raw.distances.reshape(Q, V * kk),
+                                         torch.arange(V).repeat_interleave(kk).expand(Q, -1), kk)
+        poses = self.poses[idx.clamp(min=0)]
+        if place:
+            dst_o = fs.origin.reshape(Q, V, 3)[:, 0]  # the centroid is the same for every relabelling
+            poses = ft.place_poses(poses, self.rest_root, self.origins[idx.clamp(min=0)],
+                                   self.frame_yaw[idx.clamp(min=0)], dst_o[:, None], yaw_t[:, None])
+        return PoseLookup(idx, dist, poses, var)
+
+
+def _merge_variants(idx: torch.Tensor, dist: torch.Tensor, var: torch.Tensor, k: int):
+    """Per row, the k best distinct indices of candidates idx/dist/var (Q, C)."""
+    order = torch.argsort(dist, dim=1, stable=True)
+    idx, dist, var = (torch.gather(t, 1, order) for t in (idx, dist, var))
+    C = idx.shape[1]
+    earlier = torch.tril(torch.ones(C, C, dtype=torch.bool), diagonal=-1)
+    dup = ((idx[:, :, None] == idx[:, None, :]) & earlier).any(2) | (idx < 0)
+    key = dup.to(torch.float32) * 1e9 + torch.arange(C, dtype=torch.float32)
+    sel = torch.argsort(key, dim=1, stable=True)[:, :k]
+    return tuple(torch.gather(t, 1, sel) for t in (idx, dist, var))
