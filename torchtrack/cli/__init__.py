@@ -14,7 +14,7 @@ import sys
 
 from ..errors import TorchtrackError
 
-SUBCOMMANDS = ("synth", "build-db", "track", "benchmark", "demo")
+SUBCOMMANDS = ("synth", "calibrate", "build-db", "track", "benchmark", "demo")
 
 
 def build_parser() -> argparse.ArgumentParser:

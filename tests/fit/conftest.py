@@ -1,0 +1,36 @@
+"""Fixtures for the shape-fitting tests: the body model, a camera, one in-span fit."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from torchtrack.body import BodyModel
+from torchtrack.sensor.camera import camera_preset, look_at
+
+from fit_helpers import NEAR_EYE, NEAR_TARGET, render_frames
+
+
+@pytest.fixture(scope="session")
+def model13():
+    return BodyModel.load(num_components=13)
+
+
+@pytest.fixture(scope="session")
+def near_camera():
+    return camera_preset("kinect_v1", look_at(NEAR_EYE, NEAR_TARGET))
+
+
+@pytest.fixture(scope="session")
+def span_case(model13, near_camera):
+    """A body inside the 13-component span (phi ~ N(0, 1)), its front/back frames and the fit."""
+    from torchtrack.fit import FitConfig, fit_shape
+
+    phi = torch.randn(1, 13, generator=torch.Generator().manual_seed(2))
+    frames = render_frames(model13, phi, near_camera)
+    base = FitConfig()
+    # noise-free data: no pose prior, a negligible shape prior, no floor in the scene
+    config = dataclasses.replace(base, check=False, pose_prior=0.0, segment_kwargs=dict(floor=None),
+                                 solver=dataclasses.replace(base.solver, shape_prior=1e-9))
+    result = fit_shape(frames, near_camera, ["front", "back"], model=model13, config=config)
+    return phi, frames, result

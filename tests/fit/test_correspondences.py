@@ -1,0 +1,105 @@
+"""Closest points, visibility and pairing against slow twins (brute force, dense sampling)."""
+
+import torch
+
+from torchtrack.fit.correspondences import (CloudIndex, closest_point_on_triangle, cloud_to_mesh, concat_pairs,
+                                            find_pairs, pixel_faces, plane_pairs, vertex_face_table,
+                                            visible_surface)
+
+from fit_helpers import calibration_poses
+
+
+def _dense_closest(p, a, b, c, n=200):
+    """Slow twin: minimum over a dense barycentric grid of each triangle."""
+    t = torch.linspace(0, 1, n, dtype=torch.float64)
+    u, v = torch.meshgrid(t, t, indexing="ij")
+    keep = (u + v) <= 1
+    u, v = u[keep], v[keep]
+    pts = a[:, None] + u[None, :, None] * (b - a)[:, None] + v[None, :, None] * (c - a)[:, None]
+    return ((pts - p[:, None]) ** 2).sum(-1).min(1).values
+
+
+def test_closest_point_on_triangle_matches_dense_sampling():
+    g = torch.Generator().manual_seed(0)
+    a, b, c, p = (torch.randn(300, 3, generator=g, dtype=torch.float64) for _ in range(4))
+    c[:20] = a[:20]  # degenerate: segments
+    b[20:30], c[20:30] = a[20:30], a[20:30]  # degenerate: points
+    bary, d2 = closest_point_on_triangle(p, a, b, c)
+    q = bary[:, :1] * a + bary[:, 1:2] * b + bary[:, 2:] * c
+    assert torch.allclose(((q - p) ** 2).sum(-1), d2, atol=1e-10)
+    assert bool((bary >= -1e-12).all()) and torch.allclose(bary.sum(-1), torch.ones(300, dtype=torch.float64))
+    ref = _dense_closest(p, a, b, c)
+    assert bool((d2 <= ref + 1e-12).all()), "never worse than the dense grid"
+    assert torch.allclose(d2.sqrt(), ref.sqrt(), atol=0.02)  # grid spacing bound
+
+
+def test_cloud_to_mesh_exact_on_the_surface(model13, near_camera):
+    """Rendered points lie on the mesh: their distance must be ~0 and equal a brute-force search."""
+    out = model13(torch.zeros(1, 13), calibration_poses()[:1])
+    v, n = out.vertices[0], out.normals[0]
+    surf = visible_surface(v, n, model13.faces, near_camera, facing=False)
+    from torchtrack.sensor.render import render_depth
+
+    depth = render_depth(v, model13.faces, near_camera).depth
+    pts = near_camera.backproject_world(depth)[depth > 0][::7]
+    table = vertex_face_table(model13.faces, model13.num_vertices)
+    hint = pixel_faces(pts, surf.face_index, surf.camera)
+    corners, bary, dist = cloud_to_mesh(pts, v, torch.ones_like(surf.visible), model13.faces, table, hint)
+    assert float(dist.max()) < 2e-5
+    q = (bary[..., None] * v[corners]).sum(1)
+    assert torch.allclose((q - pts).norm(dim=-1), dist, atol=1e-6)
+    # brute force over all faces on a subset (slow twin)
+    sub = pts[:300]
+    tri = v[model13.faces]
+    _, d2 = closest_point_on_triangle(sub[:, None], tri[None, :, 0], tri[None, :, 1], tri[None, :, 2])
+    assert torch.allclose(dist[:300], d2.min(1).values.sqrt(), atol=1e-5)
+
+
+def test_cloud_to_mesh_without_hint_is_an_upper_bound(model13):
+    """Off-surface points: the result is a true point on a visible face, never closer than brute force."""
+    g = torch.Generator().manual_seed(1)
+    out = model13(torch.zeros(1, 13), calibration_poses()[:1])
+    v = out.vertices[0]
+    pts = v[torch.randint(0, v.shape[0], (400,), generator=g)] + 0.01 * torch.randn(400, 3, generator=g)
+    table = vertex_face_table(model13.faces, model13.num_vertices)
+    vis = torch.ones(v.shape[0], dtype=torch.bool)
+    corners, bary, dist = cloud_to_mesh(pts, v, vis, model13.faces, table)
+    tri = v[model13.faces]
+    _, d2 = closest_point_on_triangle(pts[:, None], tri[None, :, 0], tri[None, :, 1], tri[None, :, 2])
+    exact = d2.min(1).values.sqrt()
+    assert bool((dist >= exact - 1e-6).all())
+    assert float((dist - exact).median()) < 1e-6  # right for most points
+
+
+def test_visibility_front_back_and_facing(model13, near_camera):
+    out = model13(torch.zeros(2, 13), calibration_poses())
+    front = visible_surface(out.vertices[0], out.normals[0], model13.faces, near_camera)
+    back = visible_surface(out.vertices[1], out.normals[1], model13.faces, near_camera)
+    # the body faces -Y, the camera stands at -Y: the front view sees vertices with normals towards -Y
+    ny = out.normals[0, front.visible, 1]
+    assert float((ny < 0).float().mean()) > 0.9
+    assert float((out.normals[1, back.visible, 1] < 0).float().mean()) > 0.9  # turned: world normals flip too
+    assert 1500 < int(front.visible.sum()) < 4500
+    no_facing = visible_surface(out.vertices[0], out.normals[0], model13.faces, near_camera, facing=False)
+    assert bool((front.visible <= no_facing.visible).all())
+
+
+def test_find_pairs_directions_and_weights(model13, near_camera):
+    out = model13(torch.zeros(1, 13), calibration_poses()[:1])
+    v, n = out.vertices[0], out.normals[0]
+    surf = visible_surface(v, n, model13.faces, near_camera)
+    cloud = CloudIndex(v[surf.visible][::2] + torch.tensor([0.0, 0.0, 0.03]))  # shifted up 3 cm
+    table = vertex_face_table(model13.faces, model13.num_vertices)
+    p = find_pairs(v, surf, model13.faces, table, cloud, num_mesh=200, num_cloud=100, mesh_weight=0.25,
+                   generator=torch.Generator().manual_seed(0))
+    mesh = p.cloud_ids < 0
+    assert int(mesh.sum()) == 200 and int((~mesh).sum()) == 100
+    assert abs(float(p.weights[mesh].sum()) - 0.25) < 1e-6 and abs(float(p.weights[~mesh].sum()) - 1) < 1e-6
+    M = (p.bary[..., None] * v[p.vertex_ids][p.corners]).sum(1)
+    assert torch.equal(p.point, (M - p.targets).norm(dim=-1) > 0.015), "Eq. 4: point mode beyond tau"
+    assert bool(p.point.any()) and bool((~p.point).any())
+    floor = plane_pairs(v, torch.arange(5), torch.tensor([0.0, 0.0, 1.0]), 0.0, 0.5)
+    both = concat_pairs(p, floor)
+    assert both.num_pairs == p.num_pairs + 5
+    assert torch.allclose(both.vertex_ids[both.corners[-5:, 0]], torch.arange(5))
+    assert torch.allclose(both.targets[-5:, 2], torch.zeros(5))

@@ -1,0 +1,183 @@
+"""The tracker end to end on short rendered clips: accuracy against the ground truth, lost-track
+handling and recovery, batch == single, the baseline and the ablations, the CLI."""
+
+import argparse
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from torchtrack.body import Actor
+from torchtrack.body import poses as named_poses
+from torchtrack.body import skeleton as sk
+from torchtrack.errors import TorchtrackError
+from torchtrack.sensor.scene import default_room, render_planes
+from torchtrack.track.tracker import (
+    BatchTracker,
+    Tracker,
+    TrackerConfig,
+    create_tracker,
+)
+
+EV = list(sk.EVAL_JOINT_INDICES)
+
+
+def _clip(model, actor, camera, difficulty, seconds, start=0.0):
+    from torchtrack.synth.dataset import render_clip
+    from torchtrack.synth.motions import generate_motion, ground_poses, take_seed
+
+    mo = generate_motion(difficulty, seconds + start, take_seed(0, 2, difficulty), model=model)
+    first = round(start * mo.fps)
+    with torch.no_grad():
+        q = ground_poses(model, actor.rest_vertices, mo.poses, mo.lift)[first:]
+        joints = model.pose_rest(actor.rest_vertices[None].expand(q.shape[0], -1, -1), q, normals=False).joints
+    depth = render_clip(model, actor, q, camera, planes=default_room()).depth
+    return SimpleNamespace(poses=q, joints=joints, depth=depth)
+
+
+@pytest.fixture(scope="module")
+def clip(body_model, m1, camera):
+    """1 s of take 2 of D2 (arm and leg motions) for M1, noise-free, in the room."""
+    return _clip(body_model, m1, camera, "D2", 1.0)
+
+
+@pytest.fixture(scope="module")
+def empty_room(camera):
+    return render_planes(camera, default_room())[0]
+
+
+@pytest.fixture(scope="module")
+def mean_db(body_model, small_db):
+    from torchtrack.track.database import PoseDatabase, PoseSet
+
+    return PoseDatabase.from_poses(body_model, Actor.mean(body_model),
+                                   PoseSet(small_db.poses, small_db.lift, small_db.source), progress=False)
+
+
+def _error_mm(result, joints):
+    return float((result.joints[EV] - joints[EV]).norm(dim=-1).mean()) * 1000
+
+
+def test_tracks_a_clip_better_than_standing(body_model, m1, small_db, camera, clip):
+    tracker = Tracker(body_model, m1, small_db, camera)
+    errors, trivial = [], []
+    stand = named_poses.calibration_pose()
+    for t in range(clip.depth.shape[0]):
+        r = tracker.step(clip.depth[t])
+        assert r.pose.shape == (31,) and r.joints.shape == (51, 3) and r.vertices.shape == (body_model.num_vertices, 3)
+        assert not r.lost and 0.0 <= r.confidence <= 1.0
+        errors.append(_error_mm(r, clip.joints[t]))
+        q = stand.clone()
+        q[0, :3] = clip.poses[t, :3]  # the standing pose at the true pelvis: a generous trivial tracker
+        trivial.append(_error_mm(SimpleNamespace(joints=body_model.pose_rest(m1.rest_vertices[None], q).joints[0]),
+                                 clip.joints[t]))
+    assert np.mean(errors) < 40.0, errors
+    assert np.mean(errors) < 0.5 * np.mean(trivial)
+    assert r.timings.total_ms > 0 and r.timings.segment_ms > 0
+
+
+def test_empty_frames_are_lost_and_the_track_recovers(body_model, m1, small_db, camera, clip, empty_room):
+    tracker = Tracker(body_model, m1, small_db, camera)
+    for t in range(8):
+        tracker.step(clip.depth[t])
+    held = tracker.step(clip.depth[8]).pose
+    for _ in range(4):
+        r = tracker.step(empty_room)
+        assert r.lost and r.confidence == 0.0 and r.source == "lost"
+        assert torch.equal(r.pose, held) and r.vertices is None
+    zeros = tracker.step(torch.zeros_like(empty_room))  # no depth at all: also lost, no exception
+    assert zeros.lost
+    errors = []
+    for t in range(18, 26):
+        r = tracker.step(clip.depth[t])
+        assert not r.lost
+        errors.append(_error_mm(r, clip.joints[t]))
+    assert max(errors[3:]) < 40.0, errors  # back to tracking within a few frames
+
+
+def test_batch_of_two_equals_two_single_trackers(body_model, m1, small_db, camera, clip):
+    cfg = TrackerConfig()
+    batch = BatchTracker(body_model, [m1, m1], [small_db, small_db], [camera, camera], cfg)
+    singles = [Tracker(body_model, m1, small_db, camera, cfg) for _ in range(2)]
+    for t in range(6):
+        frames = [clip.depth[t], clip.depth[t + 10]]
+        together = batch.step(frames)
+        for s, (tracker, frame) in enumerate(zip(singles, frames)):
+            alone = tracker.step(frame)
+            assert torch.allclose(together[s].pose, alone.pose, atol=2e-4)
+            assert torch.allclose(together[s].joints, alone.joints, atol=2e-4)
+            assert together[s].source == alone.source
+
+
+def test_baseline_runs_through_the_same_interface(body_model, m1, mean_db, camera, clip):
+    tracker = create_tracker("baseline", body_model, m1, mean_db, camera)
+    tracker.reset(m1, camera)
+    errors = []
+    for t in range(10):
+        r = tracker.step(clip.depth[t])
+        assert r.joints.shape == (51, 3) and r.vertices.shape == (body_model.num_vertices, 3)
+        errors.append(_error_mm(r, clip.joints[t]))
+    scale = tracker.scale
+    height_ratio = float(body_model.template[:, 2].max() / m1.rest_vertices[:, 2].max())
+    assert abs(float(scale[2]) - height_ratio) < 0.03  # the cloud is squeezed to the mean body's height
+    assert tracker.actor.source == "mean"
+    assert np.mean(errors) < 80.0
+
+
+def test_ablations_run(body_model, m1, small_db, camera, clip):
+    local = create_tracker("local_only", body_model, m1, None, camera)
+    db_only = create_tracker("db_only", body_model, m1, small_db, camera)
+    for t in range(4):
+        a, b = local.step(clip.depth[t]), db_only.step(clip.depth[t])
+        assert not a.lost and not b.lost
+    assert b.source == "database"
+    assert _error_mm(a, clip.joints[3]) < 60.0
+
+
+def test_database_of_another_actor_is_refused(body_model, small_db, camera):
+    with pytest.raises(TorchtrackError, match="built for actor"):
+        Tracker(body_model, Actor.benchmark(body_model, "F1"), small_db, camera)
+    with pytest.raises(TorchtrackError):
+        TrackerConfig(mode="nonsense")
+
+
+def test_benchmark_factory_builds_a_working_tracker(body_model, m1, camera, clip):
+    from torchtrack.synth.motions import generate_motion
+    from torchtrack.track.baseline import tracker_builder
+
+    motions = {"D1": generate_motion("D1", 1.0, 11, model=body_model)}
+    info = SimpleNamespace(actor_name="M1", actor=m1, camera=camera, model=body_model,
+                           config=SimpleNamespace(seed=0, seconds=1.0), database_motions=lambda: motions)
+    tracker = tracker_builder("personalised", db_size=300)(info)
+    tracker.reset(m1, camera)
+    r = tracker.step(clip.depth[0])
+    assert r.pose.shape == (31,) and not r.lost
+
+
+def test_cli_track_writes_every_output(body_model, m1, small_db, camera, clip, tmp_path):
+    from torchtrack.cli import track as cli
+    from torchtrack.sensor.depth_io import write_sequence
+
+    seq = write_sequence(tmp_path / "seq", clip.depth[:6], camera, fps=30.0)
+    actor_path = m1.save(tmp_path / "m1.actor.npz")
+    db_path = small_db.save(tmp_path / "m1.posedb.npz")
+    parser = argparse.ArgumentParser()
+    cli.add_parser(parser.add_subparsers())
+    out = tmp_path / "out"
+    args = parser.parse_args(["track", str(seq), "--actor", str(actor_path), "--db", str(db_path), "--out", str(out),
+                              "--mesh-every", "3", "--no-progress"])
+    assert args.func(args) == 0
+    for name in ("tracking.npz", "joints.csv", "poses.csv", "motion.bvh", "overlay.png", "summary.json"):
+        assert (out / name).is_file(), name
+    assert sorted(p.name for p in (out / "meshes").iterdir()) == ["frame_000000.ply", "frame_000003.ply"]
+    data = np.load(out / "tracking.npz", allow_pickle=False)
+    assert data["joints"].shape == (6, 51, 3)
+    assert np.abs(data["joints"][5][EV] - clip.joints[5][EV].numpy()).max() < 0.15
+    assert len((out / "joints.csv").read_text().splitlines()) == 7
+    assert json.loads((out / "summary.json").read_text())["frames"] == 6
+    bad = parser.parse_args(["track", str(seq), "--actor", str(tmp_path / "missing.actor.npz"), "--db", str(db_path),
+                             "--out", str(out)])
+    with pytest.raises(TorchtrackError):
+        bad.func(bad)

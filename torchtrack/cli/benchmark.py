@@ -1,0 +1,63 @@
+"""``torchtrack benchmark``: the paper-style synthetic tracking benchmark into a report folder."""
+
+from __future__ import annotations
+
+import argparse
+
+EXAMPLE = """examples:
+  torchtrack benchmark --quick --out out/bench-quick
+  torchtrack benchmark --trackers oracle,trivial --actors M1,F1 --difficulties D1,D3 --seconds 20 \\
+      --out out/bench --cache .cache/benchmark
+
+Trackers come from a registry (name -> "module:builder"); the reference trackers
+"oracle" (ground truth: the noise floor) and "trivial" (a fixed pose at the cloud's
+centroid: the ceiling) are always there. Clips are rendered once and cached."""
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(s.strip() for s in text.split(",") if s.strip())
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("benchmark", help="run the synthetic tracking benchmark (Table I, Figs. 6-7)",
+                       description="Render (or load cached) synthetic Kinect v1 clips of actors M1-M3, F1-F2 "
+                                   "performing motions of difficulty D1-D4, run each tracker on take 2 and "
+                                   "write tables, curves, distance maps and JSON into a report folder.",
+                       epilog=EXAMPLE, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true",
+                   help="CI size: actor M1, 2 s clips, 320x240 (other options still override)")
+    p.add_argument("--trackers", type=_names, default=("oracle", "trivial"),
+                   help="comma-separated registered trackers (default: oracle,trivial)")
+    p.add_argument("--actors", type=_names, default=None, help="comma-separated, from M1,M2,M3,F1,F2 (default: all)")
+    p.add_argument("--difficulties", type=_names, default=None, help="comma-separated, from D1,D2,D3,D4 (default: all)")
+    p.add_argument("--seconds", type=float, default=None, help="clip length in seconds (default 20; quick 2)")
+    p.add_argument("--preset", default=None, help="camera preset (default kinect_v1 640x480; quick kinect_v1_320)")
+    p.add_argument("--surface-every", type=int, default=None,
+                   help="evaluate the surface error on every n-th frame (default 10)")
+    p.add_argument("--seed", type=int, default=None, help="motion and noise seed (default 0)")
+    p.add_argument("--out", default="out/benchmark", help="report folder (default: out/benchmark)")
+    p.add_argument("--cache", default=".cache/benchmark", help="clip cache folder (default: .cache/benchmark)")
+    p.add_argument("--no-cache", action="store_true", help="render every clip afresh, write no cache")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--device", default="cpu", help="device passed to tracker builders (cpu or cuda)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import dataclasses
+
+    import torch
+
+    from ..evaluate.benchmark import BenchmarkConfig, run_benchmark, tracker_factories
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    cfg = BenchmarkConfig.quick() if args.quick else BenchmarkConfig()
+    extra = {k: v for k, v in (("preset", args.preset), ("surface_every", args.surface_every),
+                               ("seed", args.seed)) if v is not None}
+    cfg = dataclasses.replace(cfg, **extra)
+    factories = tracker_factories(args.trackers, quick=args.quick, device=args.device)
+    bench = run_benchmark(factories, actors=args.actors, difficulties=args.difficulties, seconds=args.seconds,
+                          cache_dir=None if args.no_cache else args.cache, out=args.out, config=cfg)
+    print((bench.out / "report.md").read_text())
+    return 0

@@ -1,0 +1,17 @@
+"""Shape estimation (paper Sect. III-B): fit one body shape and K poses to K depth frames.
+
+Layers, reusable by the tracker: :mod:`.correspondences` (visibility, both-way closest
+points), :mod:`.energy` (d_tau residuals, analytic Jacobians, normal equations),
+:mod:`.solver` (Levenberg-Marquardt over [shape, poses], pose-only Gauss-Newton),
+:mod:`.shape_fit` (initialisation, multiscale ICP, :func:`fit_shape`), :mod:`.report`.
+"""
+
+from .correspondences import CloudIndex, Pairs, find_pairs, vertex_face_table, visible_vertices
+from .energy import TAU, Residuals, RowLayout, frame_energy, jacobian_rows, normal_equations, residuals, row_layout
+from .shape_fit import DEFAULT_LEVELS, FitConfig, FitResult, FrameCloud, Level, fit_shape, frame_cloud
+from .solver import BodyState, LMTrace, SolverSettings, lm_solve, pose_gauss_newton, total_energy
+
+__all__ = ["CloudIndex", "Pairs", "find_pairs", "vertex_face_table", "visible_vertices", "TAU", "Residuals",
+           "RowLayout", "frame_energy", "jacobian_rows", "normal_equations", "residuals", "row_layout", "DEFAULT_LEVELS", "FitConfig",
+           "FitResult", "FrameCloud", "Level", "fit_shape", "frame_cloud", "BodyState", "LMTrace",
+           "SolverSettings", "lm_solve", "pose_gauss_newton", "total_energy"]

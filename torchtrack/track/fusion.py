@@ -1,0 +1,392 @@
+"""Per-frame observation and late fusion (Baak et al. 2011).
+
+Observation: segmentation (:func:`segment_frame`: the full
+:func:`~torchtrack.sensor.segment.segment_foreground` without a track, a fast
+:class:`SceneGate` around the last position while tracking), the cloud in the model
+space with its k-d tree (:func:`build_observation`), and the labelled geodesic
+extrema for the database query (:func:`extrema_points`).
+
+Late fusion: score pose hypotheses against the point cloud, keep the best.
+
+Every hypothesis (database poses and the local optimisation's result) is posed on
+the first ``num_vertices`` tracking vertices (an evenly spread prefix of the
+farthest-point order, see :mod:`.local_opt`) and compared with the frame's cloud by
+a cheap symmetric distance in the spirit of Baak's sparse Hausdorff distance:
+
+    score = mean_{c in C_s} min(d(c, V_h), cap) + mean_{v in V_h visible} min(d(v, C), cap)
+
+with C_s a fixed spread sample of ``num_cloud`` cloud points, V_h the hypothesis'
+posed vertices (all of them for the cloud -> model term, so a cloud point on a thin
+limb finds the limb) and C the frame's cloud (k-d tree) for the model -> cloud term,
+over the vertices that are visible by the projective test of
+:func:`.local_opt.visible_mask` (occluded vertices are not penalised). Both sides are
+sparse samples of surfaces, so a nearest-point distance has a floor of about a
+third of the sample spacing even for a perfect fit; the distance of a pair
+(x, nearest y, normal n of the model vertex) is therefore taken as
+
+    d = max(|n . (x - y)|, |x - y| - r)
+
+with r half the sample spacing of the side searched (vertices: measured on the
+template; cloud: measured per frame): the point-to-plane distance near the surface,
+the point distance (less the sampling radius) far from it. Distances are metres, so
+the score is a mean distance in metres (a few millimetres for a perfect fit).
+
+Database poses are first re-placed at the cloud: a translation moves the
+projection-weighted centroid of their camera-facing vertices onto the cloud centroid
+(the weight -n.view mimics the pixel density of a depth image, so the two centroids
+estimate the same surface mean).
+
+Glossary: H hypotheses (all streams together), Ns sampled cloud points, M vertices.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from ..errors import TorchtrackError
+from ..fit.correspondences import CloudIndex
+from ..sensor.camera import PinholeCamera, look_at
+from .geodesic import geodesic_extrema, label_extrema
+from .local_opt import (
+    Observation,
+    Posed,
+    SpaceMap,
+    nearest_rows,
+    point_spacing,
+    visible_mask,
+)
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "FusionConfig",
+    "SceneGate",
+    "Scores",
+    "best_distinct",
+    "build_observation",
+    "confidence_from_score",
+    "decimate",
+    "extrema_points",
+    "mask_bbox",
+    "replace_at_cloud",
+    "score_hypotheses",
+    "segment_frame",
+    "select_best",
+    "tracking_camera",
+]
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """Settings of the late fusion (metres)."""
+
+    num_vertices: int = 400
+    num_cloud: int = 200
+    cap: float = 0.2
+    occlusion_tol: float = 0.06
+    switch_margin: float = 0.002  # a database pose must beat the local result by this much
+    refine_challenger: bool = True  # also refine the best database pose when the local result wins
+    score_good: float = 0.012  # confidence 1 at or below
+    score_bad: float = 0.05  # confidence 0 at or above
+
+
+class Scores(NamedTuple):
+    """score (H,) symmetric distance (metres); cloud_to_model (H,), model_to_cloud (H,) the two
+    terms; visible (H,) long count of visible vertices used."""
+
+    score: torch.Tensor
+    cloud_to_model: torch.Tensor
+    model_to_cloud: torch.Tensor
+    visible: torch.Tensor
+
+
+def _cloud_samples(observations: Sequence[Observation], n: int, dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """A deterministic spread sample (B, n, 3) of every stream's cloud, and its validity (B, n)."""
+    out = torch.zeros(len(observations), n, 3, dtype=dtype, device=device)
+    valid = torch.zeros(len(observations), n, dtype=torch.bool, device=device)
+    for b, obs in enumerate(observations):
+        N = obs.points.shape[0]
+        if N == 0:
+            continue
+        idx = torch.linspace(0, N - 1, min(n, N)).round().long()  # cloud points are in pixel order
+        out[b, :idx.numel()] = obs.points[idx].to(out)
+        valid[b, :idx.numel()] = True
+    return out, valid
+
+
+def _pair_distance(x: torch.Tensor, y: torch.Tensor, normal: torch.Tensor, radius: float) -> torch.Tensor:
+    """max(|n . (x - y)|, |x - y| - radius) (...) for points x, y, normals n (..., 3)."""
+    diff = x - y
+    return torch.maximum((diff * normal).sum(-1).abs(), diff.norm(dim=-1) - radius)
+
+
+def score_hypotheses(posed: Posed, stream: torch.Tensor, observations: Sequence[Observation],
+                     cfg: FusionConfig = FusionConfig(), vertex_spacing: float = 0.0) -> Scores:
+    """Scores (H,) of hypotheses posed on tracking vertices (H, M', 3) (the first cfg.num_vertices
+    used), hypothesis h belonging to stream ``stream[h]`` (H,) long of ``observations``;
+    ``vertex_spacing`` metres is the typical distance between those vertices (see the module
+    docstring; 0 gives plain nearest-point distances)."""
+    v = posed.vertices[:, :cfg.num_vertices]
+    nrm = posed.normals[:, :cfg.num_vertices]
+    samples, valid = _cloud_samples(observations, cfg.num_cloud, v.dtype, v.device)
+    s = samples[stream]  # (H, Ns, 3)
+    ok = valid[stream]
+    j = nearest_rows(s, v)  # (H, Ns) nearest vertex
+    rows = torch.arange(v.shape[0], device=v.device)[:, None]
+    d_c = _pair_distance(s, v[rows, j], nrm[rows, j], 0.5 * vertex_spacing).clamp(max=cfg.cap)
+    c2m = (d_c * ok).sum(1) / ok.sum(1).clamp_min(1)
+    m2c = torch.full_like(c2m, cfg.cap)
+    count = torch.zeros(v.shape[0], dtype=torch.long, device=v.device)
+    for b, obs in enumerate(observations):
+        hs = (stream == b).nonzero().squeeze(1)
+        if hs.numel() == 0 or len(obs.index) == 0:
+            continue
+        vis = visible_mask(v[hs], nrm[hs], obs, cfg.occlusion_tol)
+        pv, pn = v[hs][vis], nrm[hs][vis]
+        _, i = obs.index.nearest(pv)
+        d = _pair_distance(pv, obs.points[i].to(pv), pn, 0.5 * obs.spacing).clamp(max=cfg.cap)
+        per = torch.zeros(hs.numel(), dtype=v.dtype, device=v.device)
+        per.index_add_(0, vis.nonzero()[:, 0], d)
+        n = vis.sum(1)
+        m2c[hs] = torch.where(n > 0, per / n.clamp_min(1), torch.full_like(per, cfg.cap))
+        count[hs] = n
+    return Scores(c2m + m2c, c2m, m2c, count)
+
+
+def replace_at_cloud(poses: torch.Tensor, posed: Posed, stream: torch.Tensor, observations: Sequence[Observation],
+                     num_vertices: int = 400) -> tuple[torch.Tensor, torch.Tensor]:
+    """Translate hypotheses so their facing surface centroid meets the cloud centroid.
+
+    poses (H, 31), posed tracking vertices (H, M, 3) of those poses. Returns (new poses (H, 31),
+    shifts (H, 3)); ``posed`` vertices move by the shift (the caller adds it)."""
+    v = posed.vertices[:, :num_vertices]
+    n = posed.normals[:, :num_vertices]
+    cam = torch.stack([o.camera_position.to(v) for o in observations])[stream]  # (H, 3)
+    cen = torch.stack([o.centroid.to(v) for o in observations])[stream]
+    ray = v - cam[:, None]
+    ray = ray / ray.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    w = (-(ray * n).sum(-1)).clamp_min(0)  # projected area per vertex area
+    mean = (w[..., None] * v).sum(1) / w.sum(1, keepdim=True).clamp_min(1e-9)
+    shift = cen - mean
+    out = poses.clone()
+    out[:, :3] = out[:, :3] + shift
+    return out, shift
+
+
+def confidence_from_score(score: torch.Tensor, cfg: FusionConfig = FusionConfig()) -> torch.Tensor:
+    """Confidence in [0, 1] (...) from fused scores (...) metres: 1 at ``score_good``, 0 at ``score_bad``, linear."""
+    return ((cfg.score_bad - score) / (cfg.score_bad - cfg.score_good)).clamp(0.0, 1.0)
+
+
+def select_best(scores: torch.Tensor, stream: torch.Tensor, is_local: torch.Tensor, num_streams: int,
+                margin: float = 0.0, allowed: torch.Tensor | None = None) -> torch.Tensor:
+    """Index (B,) into the hypotheses (H,) of the best one per stream (-1 when a stream has none).
+
+    A local-optimisation hypothesis (``is_local`` (H,) bool) gets a bonus of ``margin``
+    metres, so a database pose must beat it clearly to take over (no flicker);
+    ``allowed`` (H,) bool restricts the choice."""
+    eff = scores - margin * is_local.to(scores.dtype)
+    if allowed is not None:
+        eff = torch.where(allowed, eff, torch.full_like(eff, float("inf")))
+    best = torch.full((num_streams,), -1, dtype=torch.long)
+    for b in range(num_streams):
+        hs = (stream == b).nonzero().squeeze(1)
+        if hs.numel() and bool(torch.isfinite(eff[hs]).any()):
+            best[b] = hs[torch.argmin(eff[hs])]
+    return best
+
+
+# ------------------------------------------------------------------ observation
+def tracking_camera(camera: PinholeCamera) -> PinholeCamera:
+    """``camera``, or a level camera at the origin looking along +Y when it has no extrinsics."""
+    if camera.has_extrinsics:
+        return camera
+    log.warning("camera has no extrinsics; assuming a level camera at the origin looking along +Y")
+    return camera.with_extrinsics(look_at((0.0, 0.0, 0.0), (0.0, 1.0, 0.0)))
+
+
+def decimate(depth: torch.Tensor, camera: PinholeCamera, width: int | None):
+    """Depth (H, W) and camera at a processing width (integer stride, nearest pixel)."""
+    if width is None or camera.width <= width:
+        return depth, camera
+    s = math.ceil(camera.width / width)
+    d = depth[::s, ::s]
+    return d, camera.resized(d.shape[1], d.shape[0])
+
+
+class SceneGate:
+    """Per-pixel constants for the fast tracking segmentation of one camera and its scene planes.
+
+    For the pixel ray r (camera frame, z = 1) a point at depth z is X = z r, so its signed
+    distance to a camera-frame plane n . X = d is z (n . r) - d, and its world position is
+    z (R^T r) - R^T t: both are affine in z with per-pixel constants, precomputed here.
+    Planes come from :func:`torchtrack.sensor.segment.segment_foreground` (camera frame,
+    normals towards the camera); points on or behind a plane (within
+    ``max(plane_tol, plane_tol_rel z^2)``) are background, as there.
+    """
+
+    def __init__(self, camera: PinholeCamera, planes: tuple):
+        rays = camera.pixel_rays().numpy()  # (H, W, 3)
+        self.planes = planes
+        self.plane_a = [rays @ np.asarray(p.normal, dtype=np.float32) for p in planes]
+        self.plane_d = [np.float32(p.offset) for p in planes]
+        R = camera.T_cam_from_world[:3, :3].numpy().astype(np.float32)
+        t = camera.T_cam_from_world[:3, 3].numpy().astype(np.float32)
+        q = rays @ R  # (R^T r) per pixel
+        self.qx, self.qy = q[..., 0].copy(), q[..., 1].copy()
+        self.c = -(R.T @ t)
+        self.key = (camera.intrinsics_tuple(), tuple(camera.T_cam_from_world.flatten().tolist()), planes)
+
+    def mask(self, z: np.ndarray, centre: np.ndarray, radius: float, roi: tuple[int, int, int, int],
+             kw: dict) -> np.ndarray:
+        """Foreground (H, W) bool inside roi (r0, r1, c0, c1): in range, in front of every plane,
+        within ``radius`` (horizontal) of the world point centre (3,)."""
+        r0, r1, c0, c1 = roi
+        win = np.s_[r0:r1, c0:c1]
+        zs = z[win]
+        with np.errstate(invalid="ignore"):
+            keep = (zs >= kw.get("min_depth", 0.4)) & (zs <= kw.get("max_depth", 4.5))
+        tol = np.maximum(np.float32(kw.get("plane_tol", 0.03)), np.float32(kw.get("plane_tol_rel", 0.006)) * zs * zs)
+        for a, d in zip(self.plane_a, self.plane_d):
+            keep &= zs * a[win] - d >= tol
+        wx = zs * self.qx[win] + (self.c[0] - centre[0])
+        wy = zs * self.qy[win] + (self.c[1] - centre[1])
+        keep &= wx * wx + wy * wy <= radius * radius
+        out = np.zeros(z.shape, dtype=bool)
+        out[win] = keep
+        return out
+
+
+def _roi(bbox: tuple[int, int, int, int] | None, shape: tuple[int, int], margin: float) -> tuple[int, int, int, int]:
+    """The previous mask's bounding box (r0, r1, c0, c1) grown by ``margin`` of its size (+ 4 px)."""
+    H, W = shape
+    if bbox is None:
+        return 0, H, 0, W
+    r0, r1, c0, c1 = bbox
+    m = int(margin * max(r1 - r0, c1 - c0)) + 4
+    return max(0, r0 - m), min(H, r1 + m), max(0, c0 - m), min(W, c1 + m)
+
+
+def mask_bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+
+
+def segment_frame(depth: torch.Tensor, camera: PinholeCamera, gate: SceneGate | None, centre: torch.Tensor | None,
+                  bbox, *, min_points: int = 150, gate_radius: float = 1.2, roi_margin: float = 0.25,
+                  min_component: int = 20, segment_kwargs: dict | None = None
+                  ) -> tuple[np.ndarray | None, tuple, str]:
+    """Foreground mask (H, W) bool of depth (H, W) metres, or None; the scene planes; a reason.
+
+    Without a ``gate`` or a ``centre`` (no track): full :func:`segment_foreground`, which also
+    finds the planes. Else the fast :class:`SceneGate` around the world point ``centre`` (3,),
+    searched inside the previous mask's ``bbox`` (r0, r1, c0, c1) grown by ``roi_margin``, then
+    connected specks under ``min_component`` pixels removed; ``segment_kwargs`` go to
+    :func:`segment_foreground` (its range and plane tolerances are honoured by the gate).
+    """
+    from ..sensor.segment import segment_foreground
+
+    kw = segment_kwargs or {}
+    if gate is None or centre is None:
+        seg = segment_foreground(depth, camera, min_points=min_points, **kw)
+        planes = tuple(seg.planes)
+        if not seg.person_found:
+            return None, planes, seg.reason
+        return seg.mask.cpu().numpy(), planes, ""
+    z = depth.detach().cpu().float().numpy()
+    roi = _roi(bbox, z.shape, roi_margin)
+    mask = gate.mask(z, centre.detach().cpu().numpy(), gate_radius, roi, kw)
+    mask = _drop_specks(mask, min_component)
+    if int(mask.sum()) < min_points:
+        return None, gate.planes, f"no person: {int(mask.sum())} foreground pixels near the last position"
+    return mask, gate.planes, ""
+
+
+_RAYS: dict = {}
+
+
+def _rays(camera: PinholeCamera) -> np.ndarray:
+    key = camera.intrinsics_tuple()
+    if key not in _RAYS:
+        if len(_RAYS) > 8:
+            _RAYS.clear()
+        _RAYS[key] = camera.pixel_rays().numpy().reshape(-1, 3)
+    return _RAYS[key]
+
+
+def _drop_specks(mask: np.ndarray, min_size: int) -> np.ndarray:
+    import cv2
+
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if n <= 2:
+        return mask
+    small = stats[:, cv2.CC_STAT_AREA] < min_size
+    small[0] = False
+    return mask & ~small[labels]
+
+
+def build_observation(depth: torch.Tensor, camera: PinholeCamera, mask: np.ndarray, space: SpaceMap,
+                      generator: torch.Generator, max_points: int = 2500) -> tuple[Observation, torch.Tensor]:
+    """Observation (model space) of depth (H, W) segmented by mask (H, W), with at most
+    ``max_points`` cloud points (an even spread in pixel order) in its k-d tree; and all
+    foreground points (N, 3) in model space, in the mask's row-major pixel order."""
+    z = depth.detach().cpu().float()
+    flat = torch.from_numpy(np.flatnonzero(mask))
+    rays = torch.from_numpy(_rays(camera))
+    pc = z.reshape(-1)[flat, None] * rays[flat]
+    pts = space.to_model(camera.camera_to_world(pc))
+    n = pts.shape[0]
+    sub = pts if n <= max_points else pts[torch.linspace(0, n - 1, max_points).long()]
+    seg_depth = torch.where(torch.from_numpy(mask), z, torch.zeros_like(z))
+    index = CloudIndex(sub)
+    obs = Observation(sub, index, pts.mean(0), seg_depth, camera, space, space.to_model(camera.position.float()),
+                      generator, point_spacing(sub, index))
+    return obs, pts
+
+
+def extrema_points(mask: np.ndarray, pts_model: torch.Tensor, yaw: float, max_pixels: int = 1200,
+                   max_edge: float = 0.06) -> tuple[torch.Tensor, bool] | None:
+    """Five geodesic extrema of the foreground, labelled (head, hands, feet; see :mod:`.geodesic`):
+    (points (5, 3) model space, ambiguous_sides), or None when none are found.
+
+    mask (H, W) bool; pts_model (N, 3) the foreground points in mask pixel order; yaw the
+    camera heading; the mask is sampled on a grid so that at most about ``max_pixels`` nodes
+    remain, and the edge cut ``max_edge`` grows with the grid step."""
+    count = int(mask.sum())
+    s = max(1, math.ceil(math.sqrt(count / max(max_pixels, 1))))
+    grid = np.full(mask.shape, -1, dtype=np.int64)
+    grid.reshape(-1)[np.flatnonzero(mask)] = np.arange(count)
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    sel = grid[rows[0]:rows[-1] + 1:s, cols[0]:cols[-1] + 1:s]
+    m = sel >= 0
+    p = torch.zeros(*sel.shape, 3, dtype=pts_model.dtype)
+    p[torch.from_numpy(m)] = pts_model[torch.from_numpy(sel[m])]
+    try:
+        ext = geodesic_extrema(torch.from_numpy(m), p, 5, max_edge=max_edge * s, stride=1)
+    except TorchtrackError:
+        return None
+    lab = label_extrema(ext, yaw=yaw)
+    return lab.points, lab.ambiguous_sides
+
+
+def best_distinct(indices: torch.Tensor, distances: torch.Tensor, poses: torch.Tensor, k: int) -> torch.Tensor:
+    """Poses (k', 31) of the k best distinct database rows among several query rows:
+    indices, distances (R, k0), poses (R, k0, 31)."""
+    idx, dist, q = indices.reshape(-1), distances.reshape(-1), poses.reshape(-1, poses.shape[-1])
+    order = torch.argsort(dist, stable=True)
+    seen, keep = set(), []
+    for i in order.tolist():
+        j = int(idx[i])
+        if j >= 0 and j not in seen:
+            seen.add(j)
+            keep.append(i)
+        if len(keep) == k:
+            break
+    return q[keep]

@@ -1,0 +1,584 @@
+"""Local pose optimisation for tracking: batched damped Gauss-Newton on the d_tau energy, shape fixed.
+
+The energy is the shape-fitting energy of :mod:`torchtrack.fit.energy` (paper Eqs. 2-5)
+with the actor's rest mesh held fixed and only the 31 pose DoF free, evaluated on a
+fixed, evenly spread subset of M mesh vertices (the *tracking vertices*, chosen once
+per body model by farthest-point sampling on the template, so every actor and every
+stream of a batch shares them and the pose Jacobian is one batched call):
+
+* mesh -> cloud pairs: ``num_mesh`` visible tracking vertices, each with its nearest
+  cloud point (a :class:`~torchtrack.fit.correspondences.CloudIndex` k-d tree);
+* cloud -> mesh pairs: ``num_cloud`` random cloud points, each with its nearest visible
+  tracking vertex.
+
+A pair is point-to-point when it is farther apart than tau = 15 mm, else
+point-to-plane along the vertex normal (Eq. 4). Every pair contributes three rows,
+``r = A (v - t)`` with ``A = I`` (point) or ``A = n n^T`` (plane), so a batch of
+streams with equal pair counts is one ``bmm`` (padding pairs carry weight 0). Each
+direction's weights sum to 1 (a mean squared distance per direction, as in
+:func:`torchtrack.fit.correspondences.find_pairs`), times Huber IRLS weights
+(:func:`torchtrack.fit.energy.robust_weights`); pairs farther than ``max_distance``
+are dropped.
+
+Visibility of a tracking vertex: its normal faces the camera and, projected into the
+segmented depth image, it is not hidden behind an observed surface by more than
+``occlusion_tol`` (projective test against the observation; cheaper than a z-buffer
+and right where the model's own occluders are wrong).
+
+Step control (per stream, no host sync): Levenberg-Marquardt damping ``mu``; the
+pairs are rebuilt at every iteration; a step is kept when the energy of the
+*previous* pairs at the new pose is lower than at the old pose, else it is undone
+and the damping grows. Joint limits by projection (:func:`skeleton.dof_limits`).
+A weak prior ``0.5 * prior * |q_rot - q_ref_rot|^2`` keeps unobserved DoF still.
+
+Glossary: B streams, M tracking vertices, n pairs per stream, N cloud points, J joints.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from ..body import kinematics as kin
+from ..body import skeleton as sk
+from ..fit.correspondences import CloudIndex
+from ..fit.energy import TAU, robust_cost, robust_weights
+from ..sensor.camera import PinholeCamera
+
+__all__ = [
+    "BodyTemplate",
+    "FastKinematics",
+    "GNResult",
+    "GNState",
+    "LocalOptConfig",
+    "Observation",
+    "PairBatch",
+    "Posed",
+    "SpaceMap",
+    "body_template",
+    "cat_states",
+    "farthest_point_order",
+    "fast_kinematics",
+    "gauss_newton",
+    "gn_iterate",
+    "gn_start",
+    "make_pairs",
+    "nearest_rows",
+    "normal_equations_batched",
+    "pair_energy",
+    "point_spacing",
+    "pose_body",
+    "stack_templates",
+    "tracking_vertex_ids",
+    "visible_mask",
+]
+
+
+@dataclass(frozen=True)
+class LocalOptConfig:
+    """Settings of the local optimisation (metres, radians; energies are mean squared distances)."""
+
+    num_mesh: int = 300
+    num_cloud: int = 300
+    tau: float = TAU
+    robust: str = "huber"
+    delta: float = 0.03
+    max_distance: float = 0.25
+    mesh_weight: float = 1.0
+    cloud_weight: float = 1.0
+    prior: float = 2e-5
+    damping: float = 1e-2
+    damping_up: float = 4.0
+    damping_down: float = 0.4
+    occlusion_tol: float = 0.06
+    limits: bool = True
+
+
+class SpaceMap(NamedTuple):
+    """Axis-aligned scaling about an origin between the world and the *model space* the
+    tracker works in: model = origin + scale * (world - origin). Identity for the
+    personalised tracker; the Baak-style baseline scales the cloud to the mean body.
+    origin (3,), scale (3,)."""
+
+    origin: torch.Tensor
+    scale: torch.Tensor
+
+    @classmethod
+    def identity(cls, dtype=torch.float32, device=None) -> SpaceMap:
+        return cls(torch.zeros(3, dtype=dtype, device=device), torch.ones(3, dtype=dtype, device=device))
+
+    def to_model(self, world: torch.Tensor) -> torch.Tensor:
+        """World points (..., 3) -> model space."""
+        o, s = self.origin.to(world), self.scale.to(world)
+        return o + s * (world - o)
+
+    def to_world(self, model: torch.Tensor) -> torch.Tensor:
+        """Model-space points (..., 3) -> world."""
+        o, s = self.origin.to(model), self.scale.to(model)
+        return o + (model - o) / s
+
+
+@dataclass
+class Observation:
+    """One stream's segmented frame, as the optimiser and the fusion see it.
+
+    points (N, 3) model space (at most a few thousand, subsampled); index: their k-d tree;
+    centroid (3,); depth (H, W) the segmented depth (0 outside the person) for the
+    projective occlusion test; camera; space (the world <-> model map); camera_position
+    (3,) in model space; generator: the stream's random source for pair sampling;
+    spacing: typical distance between neighbouring points of ``points`` (metres).
+    """
+
+    points: torch.Tensor
+    index: CloudIndex
+    centroid: torch.Tensor
+    depth: torch.Tensor
+    camera: PinholeCamera
+    space: SpaceMap
+    camera_position: torch.Tensor
+    generator: torch.Generator
+    spacing: float = 0.0
+
+
+def point_spacing(points: torch.Tensor, index: CloudIndex | None = None, sample: int = 64) -> float:
+    """Median nearest-neighbour distance (metres) of points (N, 3), from a spread sample of them."""
+    if points.shape[0] < 2:
+        return 0.0
+    idx = torch.linspace(0, points.shape[0] - 1, min(sample, points.shape[0])).round().long()
+    tree = (index or CloudIndex(points)).tree
+    d, _ = tree.query(points[idx].detach().cpu().double().numpy(), k=2)
+    return float(np.median(d[:, 1]))
+
+
+class BodyTemplate(NamedTuple):
+    """Per-actor data for fast posing of the tracking vertices: rest_points (B|1, M, 3) the rest
+    mesh at the tracking vertices, rest_joints (B|1, J, 3), ids (M,) tracking vertex ids,
+    rest_normals (B|1, M, 3) unit normals of the rest mesh there, weights (M, J) dense skin
+    weights there."""
+
+    rest_points: torch.Tensor
+    rest_joints: torch.Tensor
+    ids: torch.Tensor
+    rest_normals: torch.Tensor
+    weights: torch.Tensor
+
+
+class Posed(NamedTuple):
+    """Tracking vertices of B bodies: vertices (B, M, 3), unit normals (B, M, 3), joints
+    (B, J, 3), skinning transforms (B, J, 3, 4) (to skin the full mesh without another
+    kinematics pass), vertex pose Jacobian (B, M, 3, 31) or None."""
+
+    vertices: torch.Tensor
+    normals: torch.Tensor
+    joints: torch.Tensor
+    transforms: torch.Tensor
+    jacobian: torch.Tensor | None
+
+    def rows(self, index) -> Posed:
+        """The bodies ``index`` (B',) of this batch."""
+        return Posed(*(None if x is None else x[index] for x in self))
+
+    def shifted(self, shift: torch.Tensor) -> Posed:
+        """All points moved by shift (B, 3) (a pure translation of the bodies)."""
+        T = self.transforms.clone()
+        T[..., 3] = T[..., 3] + shift[:, None]
+        return Posed(self.vertices + shift[:, None], self.normals, self.joints + shift[:, None], T, self.jacobian)
+
+
+def farthest_point_order(points: np.ndarray, count: int, start: int = 0) -> np.ndarray:
+    """Indices (count,) of points (N, 3) in greedy farthest-point order from ``start``:
+    every prefix is an evenly spread subset."""
+    d = np.full(points.shape[0], np.inf)
+    out = np.empty(count, dtype=np.int64)
+    cur = start
+    for i in range(count):
+        out[i] = cur
+        d = np.minimum(d, ((points - points[cur]) ** 2).sum(1))
+        cur = int(np.argmax(d))
+    return out
+
+
+@functools.lru_cache(maxsize=4)
+def _cached_ids(checksum: str, template_bytes: bytes, count: int) -> np.ndarray:
+    pts = np.frombuffer(template_bytes, dtype=np.float32).reshape(-1, 3).astype(np.float64)
+    return farthest_point_order(pts, count, start=int(np.argmax(pts[:, 2])))
+
+
+def tracking_vertex_ids(model, count: int = 600) -> torch.Tensor:
+    """The model's M = ``count`` tracking vertices (M,) long, farthest-point order on the template."""
+    t = model.template.detach().cpu().float().numpy()
+    return torch.from_numpy(_cached_ids(model.model_checksum, t.tobytes(), int(count)).copy())
+
+
+def body_template(model, rest_vertices: torch.Tensor, ids: torch.Tensor) -> BodyTemplate:
+    """:class:`BodyTemplate` of an actor's rest mesh (P, 3) for tracking vertices ids (M,)."""
+    rest = rest_vertices.to(model.template)[None]
+    ids = ids.to(rest.device)
+    normals = kin.vertex_normals(rest, model.faces)[:, ids]
+    return BodyTemplate(rest[:, ids], model.rest_joints(rest), ids, normals, model.dense_weights[ids])
+
+
+def stack_templates(templates: Sequence[BodyTemplate], index: Sequence[int] | torch.Tensor | None = None
+                    ) -> BodyTemplate:
+    """One BodyTemplate of B bodies from per-stream templates (picked by ``index`` (B,) if given)."""
+    templates = list(templates)
+    if index is not None:
+        templates = [templates[int(i)] for i in index]
+    cat = lambda f: torch.cat([getattr(t, f) for t in templates])
+    return BodyTemplate(cat("rest_points"), cat("rest_joints"), templates[0].ids, cat("rest_normals"),
+                        templates[0].weights)
+
+
+class FastKinematics:
+    """Forward kinematics of a :class:`BodyModel` with its index tables resolved once.
+
+    The same maths as ``model._kinematics`` (coupling -> slot rotations (Rodrigues) ->
+    local rotations -> global rotations and joint placement level by level), written with
+    in-place level updates instead of re-deriving gather indices on every call; it is
+    about 2.5x faster at tracking batch sizes and equal to the body model's result
+    (``tests/track/test_tracker_local.py`` compares them).
+    """
+
+    def __init__(self, model):
+        ix = model.skeleton_index
+        self.rotating, self.levels = ix.rotating, list(ix.levels[1:])
+        self.rotation_source, self.position_source = ix.rotation_source, ix.position_source
+        self.root = int(ix.rotating[0])
+        a = model.slot_axes.double()
+        a = a / a.norm(dim=-1, keepdim=True)
+        x, y, z = a.unbind(-1)
+        zero = torch.zeros_like(x)
+        self.axes = a
+        self.cross = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(-1, 3, 3)
+        self.outer = a[:, :, None] * a[:, None, :]
+        self.coupling_t = model.coupling.T.contiguous()
+        self.slots = model.rotating_slots
+        self._cast: dict = {}
+
+    def _consts(self, like: torch.Tensor):
+        key = (like.dtype, like.device)
+        if key not in self._cast:
+            self._cast[key] = tuple(t.to(like) for t in (self.cross, self.outer, self.coupling_t))
+        return self._cast[key]
+
+    def __call__(self, rest_joints: torch.Tensor, pose: torch.Tensor) -> tuple[kin.Kinematics, torch.Tensor]:
+        """(Kinematics: rotations (B, J, 3, 3), positions (B, J, 3); slot rotations E (B, n, 3, 3))
+        of rest joints (B, J, 3) posed by pose (B, 31)."""
+        cross, outer, coupling_t = self._consts(pose)
+        angles = pose @ coupling_t
+        s, c = torch.sin(angles)[..., None, None], torch.cos(angles)[..., None, None]
+        E = c * torch.eye(3, dtype=pose.dtype, device=pose.device) + s * cross + (1 - c) * outer
+        local = kin.local_rotations(E, self.slots)
+        Rg = torch.empty_like(local)
+        Rg[:, 0] = local[:, 0]
+        o = rest_joints[:, self.rotating]
+        g = torch.empty_like(o)
+        g[:, 0] = o[:, 0] + pose[:, :3]
+        for members, parents in self.levels:
+            Rp = Rg[:, parents]
+            Rg[:, members] = Rp @ local[:, members]
+            g[:, members] = g[:, parents] + (Rp @ (o[:, members] - o[:, parents])[..., None])[..., 0]
+        src = self.position_source
+        joints = g[:, src] + (Rg[:, src] @ (rest_joints - o[:, src])[..., None])[..., 0]
+        joints[:, self.root] = g[:, 0]
+        return kin.Kinematics(Rg[:, self.rotation_source], joints), E
+
+
+_FK: dict = {}
+
+
+def fast_kinematics(model) -> FastKinematics:
+    """The (cached) :class:`FastKinematics` of ``model``."""
+    key = id(model)
+    if key not in _FK or _FK[key][0] is not model:
+        if len(_FK) > 4:
+            _FK.clear()
+        _FK[key] = (model, FastKinematics(model))
+    return _FK[key][1]
+
+
+def pose_body(model, template: BodyTemplate, pose: torch.Tensor, jacobian: bool = False,
+              vertex_slice: int | None = None) -> Posed:
+    """Pose the tracking vertices (optionally only the first ``vertex_slice``) for poses (B, 31).
+
+    ``template`` holds one body (broadcast to B) or B bodies. One forward kinematics pass serves the skinning and, with
+    ``jacobian``, the analytic vertex Jacobian of ``BodyModel`` (the same terms as
+    ``model.pose_jacobian_rest``). Normals are the rest normals turned by the blended
+    skinning rotation (standard LBS normals), renormalised.
+    """
+    B = pose.shape[0]
+    ids = template.ids if vertex_slice is None else template.ids[:vertex_slice]
+    M = ids.shape[0]
+    joints0 = template.rest_joints.expand(B, -1, -1)
+    k, E = fast_kinematics(model)(joints0, pose)
+    T = kin.skinning_transforms(k, joints0)  # (B, J, 3, 4)
+    W = template.weights[:M].to(pose.dtype)
+    A = (W @ T.reshape(B, T.shape[1], 12)).reshape(B, M, 3, 4)
+    rest_v = template.rest_points[:, :M].expand(B, -1, -1)
+    n0 = template.rest_normals[:, :M].expand(B, -1, -1)
+    v = kin.matvec3(A[..., :3], rest_v) + A[..., 3]
+    n = kin.matvec3(A[..., :3], n0)
+    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    jac = None
+    if jacobian:
+        jac = model._pose_terms(rest_v, joints0, k, E, ids)[0]
+    return Posed(v, n, k.positions, T, jac)
+
+
+def visible_mask(vertices: torch.Tensor, normals: torch.Tensor, obs: Observation, tol: float) -> torch.Tensor:
+    """Visible tracking vertices (..., M) bool of one stream: facing the camera and not hidden
+    behind the observed surface by more than ``tol`` (vertices, normals (..., M, 3) model space)."""
+    facing = ((vertices - obs.camera_position.to(vertices)) * normals).sum(-1) < 0
+    proj = obs.camera.project(obs.space.to_world(vertices))
+    uv = proj.pixels.round().long()
+    H, W = obs.depth.shape
+    u, v = uv[..., 0], uv[..., 1]
+    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H) & (proj.depth > 0)
+    seen = obs.depth.to(vertices)[v.clamp(0, H - 1), u.clamp(0, W - 1)]
+    hidden = inside & (seen > 0) & (seen < proj.depth - tol)
+    return facing & ~hidden
+
+
+class PairBatch(NamedTuple):
+    """Pairs of B streams, n per stream (padded): vertex (B, n) long index into the tracking
+    vertices; target (B, n, 3); point (B, n) bool point-to-point mode; weight (B, n) the
+    direction weights (0 for padding and dropped pairs; IRLS weights are applied later)."""
+
+    vertex: torch.Tensor
+    target: torch.Tensor
+    point: torch.Tensor
+    weight: torch.Tensor
+
+
+def _sample(count: int, n: int, gen: torch.Generator) -> torch.Tensor:
+    if count <= n:
+        return torch.arange(count)
+    return torch.randperm(count, generator=gen)[:n]
+
+
+def _mesh_to_cloud(v: torch.Tensor, vis: torch.Tensor, obs: Observation, cfg: LocalOptConfig):
+    """num_mesh visible vertices of one stream with their nearest cloud points:
+    (vertex (n_m,), target (n_m, 3), distance (n_m,), valid (n_m,) bool), padded."""
+    n_m = cfg.num_mesh
+    vertex = torch.zeros(n_m, dtype=torch.long)
+    target = torch.zeros(n_m, 3, dtype=v.dtype)
+    dist = torch.full((n_m,), float("inf"), dtype=v.dtype)
+    vis_ids = vis.nonzero().squeeze(1).cpu()
+    if vis_ids.numel() and len(obs.index):
+        vm = vis_ids[_sample(vis_ids.numel(), n_m, obs.generator)]
+        d_m, i_m = obs.index.nearest(v[vm].cpu())
+        m = vm.numel()
+        vertex[:m], target[:m], dist[:m] = vm, obs.points[i_m].cpu().to(v.dtype), d_m.to(v.dtype)
+    return vertex, target, dist
+
+
+def nearest_rows(x: torch.Tensor, y: torch.Tensor, allowed: torch.Tensor | None = None) -> torch.Tensor:
+    """Index (B, N) of the nearest of points y (B, M, 3) to each of x (B, N, 3), among ``allowed``
+    (B, M) bool (rows without any allowed point get index 0). One small host k-d tree per batch
+    row (faster than a dense distance matrix at these sizes, about 2.5x on this CPU)."""
+    out = torch.zeros(x.shape[:2], dtype=torch.long)
+    xs, ys = x.detach().cpu().double().numpy(), y.detach().cpu().double().numpy()
+    for b in range(x.shape[0]):
+        ids = torch.arange(y.shape[1]) if allowed is None else allowed[b].nonzero().squeeze(1).cpu()
+        if ids.numel() == 0:
+            continue
+        _, j = cKDTree(ys[b, ids.numpy()]).query(xs[b])
+        out[b] = ids[torch.as_tensor(j, dtype=torch.long)]
+    return out.to(x.device)
+
+
+def make_pairs(posed: Posed, observations: Sequence[Observation], cfg: LocalOptConfig) -> PairBatch:
+    """Both-way pairs of B streams at posed tracking vertices (B, M, 3).
+
+    mesh -> cloud by the stream's k-d tree; cloud -> mesh by a small k-d tree over the
+    visible tracking vertices (host)."""
+    v = posed.vertices.detach()
+    dev, dt = v.device, v.dtype
+    B, n_c = v.shape[0], cfg.num_cloud
+    vis = torch.stack([visible_mask(v[b], posed.normals[b], o, cfg.occlusion_tol) for b, o in enumerate(observations)])
+    mesh = [_mesh_to_cloud(v[b], vis[b], o, cfg) for b, o in enumerate(observations)]
+    vm, tm, dm = (torch.stack(t).to(dev) for t in zip(*mesh))
+    pts = torch.zeros(B, n_c, 3, dtype=dt, device=dev)
+    have = torch.zeros(B, n_c, dtype=torch.bool, device=dev)
+    for b, o in enumerate(observations):
+        ci = _sample(len(o.index), n_c, o.generator)
+        pts[b, :ci.numel()] = o.points[ci].to(pts)
+        have[b, :ci.numel()] = True
+    vc = nearest_rows(pts, v, vis)  # (B, n_c)
+    dc = (pts - _gather(v, vc)).norm(dim=-1)
+    dc = torch.where(have & vis.any(1, keepdim=True), dc, torch.full_like(dc, float("inf")))
+    ok_m, ok_c = dm <= cfg.max_distance, dc <= cfg.max_distance
+    w_m = ok_m.to(dt) * cfg.mesh_weight / ok_m.sum(1, keepdim=True).clamp_min(1)
+    w_c = ok_c.to(dt) * cfg.cloud_weight / ok_c.sum(1, keepdim=True).clamp_min(1)
+    dist = torch.cat([dm, dc], 1)
+    return PairBatch(torch.cat([vm, vc], 1), torch.cat([tm, pts], 1), dist > cfg.tau, torch.cat([w_m, w_c], 1))
+
+
+def _gather(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """x (B, M, ...) gathered at index (B, n) -> (B, n, ...)."""
+    return x[torch.arange(x.shape[0], device=x.device)[:, None], index]
+
+
+def _rows(posed: Posed, pairs: PairBatch):
+    """Residual rows: r (B, n, 3), and the pair distance |d_tau| (B, n) in its mode."""
+    diff = _gather(posed.vertices, pairs.vertex) - pairs.target.to(posed.vertices)
+    nrm = _gather(posed.normals, pairs.vertex)
+    plane = (diff * nrm).sum(-1)
+    zero = torch.zeros_like(plane)
+    r = torch.where(pairs.point[..., None], diff, torch.stack([plane, zero, zero], -1))
+    dist = torch.where(pairs.point, diff.norm(dim=-1), plane.abs())
+    return r, dist, nrm
+
+
+def pair_energy(posed: Posed, pairs: PairBatch, cfg: LocalOptConfig) -> torch.Tensor:
+    """Robust data energy (B,) of the pairs at a pose: sum_i w_i rho(|d_tau,i|) (Huber)."""
+    _, dist, _ = _rows(posed, pairs)
+    return (pairs.weight * robust_cost(dist, cfg.robust, cfg.delta)).sum(1)
+
+
+def normal_equations_batched(posed: Posed, pairs: PairBatch, cfg: LocalOptConfig):
+    """Gauss-Newton system per stream: H (B, 31, 31) = R^T W R, g (B, 31) = R^T W r, and the robust
+    energy (B,) (as :func:`pair_energy`), for the rows r = A (v - t) of every pair (A = I for
+    point pairs: three rows J; A = n n^T for plane pairs: the single row n^T J) with weights
+    w_pair * IRLS(|d_tau|). Normals and weights are held fixed."""
+    diff = _gather(posed.vertices, pairs.vertex) - pairs.target.to(posed.vertices)
+    nrm = _gather(posed.normals, pairs.vertex)
+    plane = (diff * nrm).sum(-1)
+    dist = torch.where(pairs.point, diff.norm(dim=-1), plane.abs())
+    J = _gather(posed.jacobian, pairs.vertex)  # (B, n, 3, 31)
+    nJ = torch.einsum("bnc,bncd->bnd", nrm, J)  # plane rows
+    w = pairs.weight * robust_weights(dist, cfg.robust, cfg.delta)
+    w_pt = (w * pairs.point).repeat_interleave(3, dim=1)  # (B, 3n)
+    w_pl = w * ~pairs.point
+    B, n = w.shape
+    Jf = J.reshape(B, n * 3, -1)
+    Jw = Jf * w_pt[..., None]
+    nJw = nJ * w_pl[..., None]
+    H = Jw.transpose(1, 2) @ Jf + nJw.transpose(1, 2) @ nJ
+    g = (Jw.transpose(1, 2) @ diff.reshape(B, n * 3, 1))[..., 0] + (nJw.transpose(1, 2) @ plane[..., None])[..., 0]
+    energy = (pairs.weight * robust_cost(dist, cfg.robust, cfg.delta)).sum(1)
+    return H, g, energy
+
+
+def _prior_terms(pose: torch.Tensor, ref: torch.Tensor, weight: float):
+    """Prior Hessian diagonal (31,) and gradient (B, 31) on the rotational DoF (not the yaw)."""
+    mask = torch.zeros(pose.shape[-1], dtype=pose.dtype, device=pose.device)
+    mask[4:] = 1.0
+    return weight * mask, weight * mask * (pose - ref)
+
+
+def _damped_solve(H: torch.Tensor, g: torch.Tensor, mu: torch.Tensor) -> torch.Tensor:
+    """Steps (B, 31) solving (H + mu (diag H + eps)) d = -g by batched Cholesky; failures give 0."""
+    d = H.diagonal(dim1=1, dim2=2).clamp_min(0)
+    d = d + 1e-9 + 1e-6 * d.amax(1, keepdim=True)
+    A = H + torch.diag_embed(mu[:, None] * d)
+    L, info = torch.linalg.cholesky_ex(A)
+    step = -torch.cholesky_solve(g[..., None], L)[..., 0]
+    ok = (info == 0)[:, None] & torch.isfinite(step).all(1, keepdim=True)
+    return torch.where(ok, step, torch.zeros_like(step))
+
+
+def _clamp(pose: torch.Tensor, limits) -> torch.Tensor:
+    return pose if limits is None else torch.maximum(torch.minimum(pose, limits[1]), limits[0])
+
+
+class GNState(NamedTuple):
+    """Resumable Gauss-Newton state of B bodies: poses (B, 31); posed at those poses (with the
+    Jacobian when another iteration may follow); mu (B,) damping; ref (B, 31) prior reference;
+    energy (B,) the data energy of the last pairs at ``poses``."""
+
+    poses: torch.Tensor
+    posed: Posed
+    mu: torch.Tensor
+    ref: torch.Tensor
+    energy: torch.Tensor
+
+    def rows(self, index) -> GNState:
+        return GNState(self.poses[index], self.posed.rows(index), self.mu[index], self.ref[index], self.energy[index])
+
+
+def cat_states(states: Sequence[GNState]) -> GNState:
+    """Concatenate GN states (all with Jacobians or all without)."""
+    posed = Posed(*(None if xs[0] is None else torch.cat(xs) for xs in zip(*(s.posed for s in states))))
+    return GNState(torch.cat([s.poses for s in states]), posed, torch.cat([s.mu for s in states]),
+                   torch.cat([s.ref for s in states]), torch.cat([s.energy for s in states]))
+
+
+def gn_start(model, template: BodyTemplate, poses: torch.Tensor, cfg: LocalOptConfig = LocalOptConfig(),
+             ref_poses: torch.Tensor | None = None) -> GNState:
+    """GN state at poses (B, 31) (clamped into the joint limits); ref_poses default: the poses."""
+    limits = sk.dof_limits(poses.dtype, poses.device) if cfg.limits else None
+    q = _clamp(poses.detach().clone(), limits)
+    ref = q.clone() if ref_poses is None else ref_poses.to(q)
+    mu = torch.full((q.shape[0],), cfg.damping, dtype=q.dtype, device=q.device)
+    return GNState(q, pose_body(model, template, q, jacobian=True), mu, ref,
+                   torch.full_like(mu, float("inf")))
+
+
+def _prior_energy(q: torch.Tensor, ref: torch.Tensor, weight: float) -> torch.Tensor:
+    return 0.5 * weight * ((q - ref)[:, 4:] ** 2).sum(1)
+
+
+def gn_iterate(model, template: BodyTemplate, state: GNState, observations: Sequence[Observation],
+               cfg: LocalOptConfig = LocalOptConfig(), iterations: int = 2, keep_jacobian: bool = False) -> GNState:
+    """``iterations`` damped Gauss-Newton iterations from ``state`` (which must carry Jacobians).
+
+    Per iteration: pairs at the current pose, the damped step, the candidate posed (one
+    kinematics pass, with the Jacobian unless it is the last iteration and not
+    ``keep_jacobian``), and per-stream acceptance by the energy of those pairs.
+    """
+    limits = sk.dof_limits(state.poses.dtype, state.poses.device) if cfg.limits else None
+    q, posed, mu, ref, energy = state
+    for it in range(iterations):
+        pairs = make_pairs(posed, observations, cfg)
+        H, g, e_data = normal_equations_batched(posed, pairs, cfg)
+        ph, pg = _prior_terms(q, ref, cfg.prior)
+        e_old = e_data + _prior_energy(q, ref, cfg.prior)
+        cand = _clamp(q + _damped_solve(H + torch.diag_embed(ph.expand_as(q)), g + pg, mu), limits)
+        jac = keep_jacobian or it < iterations - 1
+        posed_c = pose_body(model, template, cand, jacobian=jac)
+        e_new = pair_energy(posed_c, pairs, cfg) + _prior_energy(cand, ref, cfg.prior)
+        acc = e_new < e_old
+        q = torch.where(acc[:, None], cand, q)
+        mu = torch.where(acc, mu * cfg.damping_down, mu * cfg.damping_up).clamp(1e-6, 1e4)
+        energy = torch.where(acc, e_new, e_old)
+        posed = _select_posed(acc, posed_c, posed, keep_jacobian=jac)
+    return GNState(q, posed, mu, ref, energy)
+
+
+class GNResult(NamedTuple):
+    """poses (B, 31); energy (B,) final data energy of the last pairs; posed: the tracking
+    vertices at the final poses (no Jacobian); iterations run."""
+
+    poses: torch.Tensor
+    energy: torch.Tensor
+    posed: Posed
+    iterations: int
+
+
+def gauss_newton(model, templates: BodyTemplate | Sequence[BodyTemplate], poses: torch.Tensor,
+                 observations: Sequence[Observation], cfg: LocalOptConfig = LocalOptConfig(),
+                 iterations: int = 3, ref_poses: torch.Tensor | None = None) -> GNResult:
+    """Run ``iterations`` damped Gauss-Newton iterations for B streams at once.
+
+    templates: one BodyTemplate per stream (or one for all); poses (B, 31) initial poses;
+    observations: B :class:`Observation`; ref_poses (B, 31) the prior's reference
+    (default: the initial poses). Pairs are rebuilt at every iteration.
+    """
+    tpl = templates if isinstance(templates, BodyTemplate) else stack_templates(templates)
+    st = gn_iterate(model, tpl, gn_start(model, tpl, poses, cfg, ref_poses), observations, cfg, iterations)
+    posed = st.posed._replace(jacobian=None)
+    return GNResult(st.poses, st.energy, posed, iterations)
+
+
+def _select_posed(acc: torch.Tensor, a: Posed, b: Posed, keep_jacobian: bool) -> Posed:
+    pick = lambda x, y: torch.where(acc.reshape(-1, *([1] * (x.ndim - 1))), x, y)
+    jac = pick(a.jacobian, b.jacobian) if keep_jacobian and a.jacobian is not None else None
+    return Posed(pick(a.vertices, b.vertices), pick(a.normals, b.normals), pick(a.joints, b.joints),
+                 pick(a.transforms, b.transforms), jac)

@@ -1,0 +1,639 @@
+"""The personalised real-time tracker (paper Sect. IV; Baak et al. 2011 with a personalised body).
+
+Per frame and stream (:meth:`BatchTracker.step`; streams are batched stage by stage):
+
+1. **Segment** the person (:func:`.fusion.segment_frame`): the first frame and every
+   frame without a track use :func:`torchtrack.sensor.segment.segment_foreground`,
+   which also finds the floor and background planes; while tracking, a fast gate
+   reuses those planes (range, plane removal, a cylinder around the last pelvis, the
+   last bounding box grown by ``roi_margin``, speck removal). Depth is decimated to
+   ``process_width`` first (320: a 640x480 frame is processed at 320x240).
+2. **Cloud** in the world frame (camera extrinsics) -> the model space (identity here,
+   scaled for the baseline), at most ``max_cloud_points`` of it in a k-d tree.
+3. **Local optimisation** (:mod:`.local_opt`) from a constant-velocity prediction of the
+   last pose (the prediction is only the initial guess): ``local_iterations`` damped
+   Gauss-Newton iterations of the d_tau energy, shape fixed, all streams in one batch.
+4. **Features and lookup**: five geodesic extrema (:mod:`.geodesic`), labelled from their
+   geodesic structure (and, while tracking, also by the last pose's end effectors),
+   ambiguous sides queried with swapped labels; k database poses per stream, one faiss
+   query for all streams sharing a database. A tracked stream queries at least every
+   ``lookup_every`` frames and whenever its local result scores worse than
+   ``lookup_ratio`` times its running level (a cut, a jump, a slip): a frame the local
+   optimisation explains well cannot be improved by a database pose.
+5. **Late fusion** (:mod:`.fusion`): database poses re-placed at the cloud centroid,
+   every hypothesis (database poses, the local result) scored with the symmetric sparse
+   distance, the best kept (the local result wins within ``switch_margin``); the best
+   database pose is refined too when the local result wins (``refine_challenger``).
+   Refinement: ``refine_iterations`` more for the local result, ``database_iterations``
+   for database poses, ``init_iterations`` when (re-)initialising; the refined scores
+   pick the result.
+6. **Output**: pose, 51 joints (world), optional mesh; confidence from the final score;
+   optional one-euro smoothing of the output (the tracking state stays unfiltered).
+
+Lost track: no person in the frame gives ``lost=True``, confidence 0 and the last
+pose held; a final score above ``lost_score`` for ``lost_after`` frames drops the
+track too. Without a track the next frame re-initialises from the database (plus a
+standing pose facing the camera) with ``init_iterations``.
+
+Ablations (``TrackerConfig.mode``): "full"; "local" (local optimisation alone, started
+from a standing pose); "database" (database lookup and scoring alone, no optimisation).
+
+Shapes: B streams, H x W depth, J = 51 joints, P vertices, k hypotheses.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+
+import torch
+
+from ..body import Actor
+from ..body import kinematics as kin
+from ..body import poses as named_poses
+from ..body import skeleton as sk
+from ..errors import TorchtrackError
+from ..sensor.camera import PinholeCamera
+from . import fusion as fu
+from . import local_opt as lo
+from .features import camera_yaw, effector_joint_points, side_swap_permutations
+from .geodesic import label_by_reference
+from .smoothing import OneEuroConfig, OneEuroFilter, constant_velocity, unwrap_yaw
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "MODES",
+    "TRACKER_KINDS",
+    "BatchTracker",
+    "StageTimings",
+    "TrackResult",
+    "Tracker",
+    "TrackerConfig",
+    "create_tracker",
+]
+
+MODES = ("full", "local", "database")
+STAGES = ("segment", "features", "lookup", "local", "fusion", "refine", "output")
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Tracker settings (metres, seconds). See the module docstring for the stages."""
+
+    mode: str = "full"
+    k: int = 8
+    num_tracking_vertices: int = 600
+    local_iterations: int = 2
+    refine_iterations: int = 1
+    database_iterations: int = 3
+    init_iterations: int = 6
+    prediction_gain: float = 0.5
+    process_width: int | None = 320
+    max_cloud_points: int = 2500
+    min_points: int = 150
+    gate_radius: float = 1.2
+    roi_margin: float = 0.25
+    min_component: int = 20
+    geodesic_max_pixels: int = 1200
+    geodesic_max_edge: float = 0.06
+    side_swaps: bool = True
+    lookup_every: int = 6
+    lookup_ratio: float | None = 1.25
+    lost_score: float = 0.08
+    lost_after: int = 3
+    return_vertices: bool = True
+    threads: int | None = 1  # torch intra-op threads while stepping (None: leave torch's setting)
+    fps: float = 30.0
+    seed: int = 0
+    local: lo.LocalOptConfig = field(default_factory=lo.LocalOptConfig)
+    fusion: fu.FusionConfig = field(default_factory=fu.FusionConfig)
+    smoothing: OneEuroConfig = field(default_factory=OneEuroConfig)
+    segment_kwargs: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise TorchtrackError(f"tracker mode must be one of {MODES}, got {self.mode!r}")
+
+
+@dataclass(frozen=True)
+class StageTimings:
+    """Wall time per stage in milliseconds (for a batch: the whole batch's time)."""
+
+    segment_ms: float = 0.0
+    features_ms: float = 0.0
+    lookup_ms: float = 0.0
+    local_ms: float = 0.0
+    fusion_ms: float = 0.0
+    refine_ms: float = 0.0
+    output_ms: float = 0.0
+    total_ms: float = 0.0
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """One stream's frame: pose (31,) world; joints (J, 3) world; vertices (P, 3) world or None;
+    confidence in [0, 1]; lost; score (metres, the fused symmetric distance; nan when lost);
+    source ("local", "database", "init", "lost"); num_points in the segmented cloud; timings."""
+
+    frame: int
+    pose: torch.Tensor
+    joints: torch.Tensor
+    vertices: torch.Tensor | None
+    confidence: float
+    lost: bool
+    score: float
+    source: str
+    num_points: int
+    timings: StageTimings
+
+
+@dataclass
+class _Stream:
+    """Tracking state of one stream (small, fixed size: memory stays flat)."""
+
+    actor: Actor
+    database: object | None
+    camera: PinholeCamera
+    template: lo.BodyTemplate
+    rest_vertices: torch.Tensor
+    space: lo.SpaceMap
+    generator: torch.Generator
+    gate: fu.SceneGate | None = None
+    bbox: tuple | None = None
+    pose: torch.Tensor | None = None  # (31,) model space, unfiltered
+    before: torch.Tensor | None = None
+    held: TrackResult | None = None
+    frame: int = 0
+    bad: int = 0
+    centre: torch.Tensor | None = None  # (3,) world pelvis of the last tracked frame
+    observation: lo.Observation | None = None
+    filter: OneEuroFilter = field(default_factory=OneEuroFilter)
+    calibrated: bool = True
+    score_level: float | None = None  # running level of the final score while tracked (metres)
+    since_lookup: int = 0
+
+
+class BatchTracker:
+    """Track B depth streams at once on one device.
+
+    ``BatchTracker(model, actors, databases, cameras, config)``: one actor, database (a
+    :class:`~.database.PoseDatabase` built for that actor; None only in "local" mode) and
+    camera per stream (a single object is used for every stream). ``step(depths)`` takes
+    B depth images (B, H, W) or a list of (H, W) tensors, metres, and returns B
+    :class:`TrackResult`. Streams are independent: a batch gives the same results as B
+    single trackers with the same config.
+    """
+
+    def __init__(self, model, actors, databases, cameras, config: TrackerConfig = TrackerConfig(),
+                 num_streams: int | None = None):
+        self.model, self.config = model, config
+        n = num_streams or max(len(x) if isinstance(x, (list, tuple)) else 1 for x in (actors, databases, cameras))
+        as_list = lambda x: list(x) if isinstance(x, (list, tuple)) else [x] * n
+        actors, databases, cameras = as_list(actors), as_list(databases), as_list(cameras)
+        if not len(actors) == len(databases) == len(cameras) == n:
+            raise TorchtrackError(f"{len(actors)} actors, {len(databases)} databases, {len(cameras)} cameras "
+                                  f"for {n} streams")
+        self.ids = lo.tracking_vertex_ids(model, max(config.num_tracking_vertices, config.fusion.num_vertices))
+        self.vertex_spacing = lo.point_spacing(model.template[self.ids[:config.fusion.num_vertices]])
+        self.streams = [self._new_stream(a, d, c) for a, d, c in zip(actors, databases, cameras)]
+
+    # ---------------------------------------------------------------- state
+    def _model_actor(self, actor: Actor) -> Actor:
+        return actor
+
+    def _new_stream(self, actor: Actor, database, camera: PinholeCamera) -> _Stream:
+        body = self._model_actor(actor)
+        if camera is None:
+            raise TorchtrackError("the tracker needs a camera (intrinsics and extrinsics)")
+        if self.config.mode != "local":
+            _check_database(database, body)
+        rest = body.rest_vertices.to(self.model.template)
+        gen = torch.Generator().manual_seed(int(self.config.seed))
+        dt = self.model.template.dtype
+        return _Stream(body, database, fu.tracking_camera(camera), lo.body_template(self.model, rest, self.ids), rest,
+                       lo.SpaceMap.identity(dt), gen, filter=OneEuroFilter(self.config.smoothing))
+
+    def reset(self, stream: int | None = None, actor: Actor | None = None, camera: PinholeCamera | None = None,
+              database=None) -> None:
+        """Forget the tracking state of every stream (or of ``stream``); optionally switch its actor,
+        camera or database."""
+        targets = range(len(self.streams)) if stream is None else [stream]
+        for b in targets:
+            s = self.streams[b]
+            new_db = database if database is not None else s.database
+            if actor is not None and database is None and self.config.mode != "local":
+                _check_database(new_db, self._model_actor(actor))
+            self.streams[b] = self._new_stream(actor if actor is not None else s.actor, new_db,
+                                               camera if camera is not None else s.camera)
+
+    @property
+    def num_streams(self) -> int:
+        return len(self.streams)
+
+    @property
+    def actors(self) -> list[Actor]:
+        """The body each stream poses (the mean body for the baseline)."""
+        return [s.actor for s in self.streams]
+
+    # ---------------------------------------------------------------- step
+    def step(self, depths) -> list[TrackResult]:
+        """Track one frame per stream: depths (B, H, W) or B tensors (H, W), metres (0 = no return)."""
+        depths = list(depths)
+        if len(depths) != self.num_streams:
+            raise TorchtrackError(f"{len(depths)} depth frames for {self.num_streams} streams")
+        with _threads(self.config.threads), torch.no_grad():
+            return self._step(depths)  # type: ignore[return-value]
+
+    def _step(self, depths: list, only: Sequence[int] | None = None) -> list[TrackResult | None]:
+        """One frame for every stream, or only for streams ``only`` (the others keep their state
+        and get None)."""
+        cfg, B = self.config, self.num_streams
+        run = list(range(B)) if only is None else sorted(only)
+        t = {k: 0.0 for k in STAGES}
+        t_start = time.perf_counter()
+        clock = [t_start]
+
+        def lap(stage: str) -> None:
+            now = time.perf_counter()
+            t[stage] += (now - clock[0]) * 1e3
+            clock[0] = now
+
+        obs: list[lo.Observation | None] = [None] * B
+        crops: list = [None] * B
+        for b in run:
+            obs[b], crops[b] = self._segment(self.streams[b], torch.as_tensor(depths[b]))
+        lap("segment")
+        active = [b for b in run if obs[b] is not None]
+        local = self._local(active, obs)
+        lap("local")
+        hyps = self._lookup(self._need_lookup(active, obs, local), obs, crops, lap) if cfg.mode != "local" else {}
+        cands = self._fuse(active, obs, hyps, local)
+        lap("fusion")
+        final = self._refine(obs, cands, local)
+        lap("refine")
+        return self._outputs(run, obs, final, t, lap, t_start)
+
+    def _segment(self, s: _Stream, depth: torch.Tensor):
+        cam0 = s.camera
+        if tuple(depth.shape) != cam0.shape:
+            raise TorchtrackError(f"depth frame is {tuple(depth.shape)} (H, W), the camera {cam0.shape}")
+        d, cam = fu.decimate(depth, cam0, self.config.process_width)
+        tracking = s.pose is not None
+        c = self.config
+        mask, planes, _ = fu.segment_frame(d, cam, s.gate if tracking else None, s.centre if tracking else None,
+                                           s.bbox, min_points=c.min_points, gate_radius=c.gate_radius,
+                                           roi_margin=c.roi_margin, min_component=c.min_component,
+                                           segment_kwargs=c.segment_kwargs)
+        if s.gate is None or s.gate.planes != planes:
+            s.gate = fu.SceneGate(cam, planes)
+        if mask is None:
+            s.observation, s.bbox = None, None
+            return None, None
+        s.bbox = fu.mask_bbox(mask)
+        ob, pts = fu.build_observation(d, cam, mask, s.space, s.generator, c.max_cloud_points)
+        s.observation = ob
+        return ob, (mask, pts)
+
+    def _need_lookup(self, active, obs, local) -> list[int]:
+        """Streams that query the database this frame.
+
+        Every stream without a local result does. A tracked stream does at least every
+        ``lookup_every`` frames, and in between only when its local result scores worse
+        than ``lookup_ratio`` times its running score level (a jump, a cut, a slip into a
+        wrong pose); a well-tracked frame cannot be improved by a database pose anyway."""
+        cfg = self.config
+        if local is None or cfg.lookup_every <= 1 or cfg.lookup_ratio is None:
+            return active
+        tracked, _, sc = local
+        score = dict(zip(tracked, sc.tolist()))
+        out = []
+        for b in active:
+            s = self.streams[b]
+            due = s.since_lookup + 1 >= cfg.lookup_every or b not in score or s.score_level is None
+            if due or score[b] > cfg.lookup_ratio * s.score_level:
+                out.append(b)
+        for b in active:
+            self.streams[b].since_lookup = 0 if b in out else self.streams[b].since_lookup + 1
+        return out
+
+    def _lookup(self, active, obs, crops, lap) -> dict:
+        """Placed database poses per stream: {b: (k', 31)}.
+
+        Each stream queries its structure-labelled extrema (with left/right swaps when a side
+        is ambiguous) and, while tracking, the same extrema labelled by the nearest end
+        effectors of its last pose (robust where the geodesic structure misleads, e.g. hands
+        above the head); one faiss query serves all streams sharing a database."""
+        cfg = self.config
+        queries: dict[int, list] = {}
+        for b in active:
+            s = self.streams[b]
+            mask, pts = crops[b]
+            found = fu.extrema_points(mask, pts, camera_yaw(s.camera), cfg.geodesic_max_pixels, cfg.geodesic_max_edge)
+            if found is None:
+                continue
+            rows = [found[0]]
+            if s.held is not None and s.pose is not None:
+                ref = s.space.to_model(effector_joint_points(s.held.joints[None])[0])
+                rows.append(found[0][label_by_reference(found[0], ref).order])
+            queries.setdefault(id(s.database), []).append((b, rows, found[1]))
+        lap("features")
+        out = {}
+        for group in queries.values():
+            db = self.streams[group[0][0]].database
+            pts = torch.stack([r for _, rows, _ in group for r in rows]).float()
+            owner = [b for b, rows, _ in group for _ in rows]
+            yaw = torch.tensor([camera_yaw(self.streams[b].camera) for b in owner])
+            amb = any(a for _, _, a in group)
+            perms = side_swap_permutations() if (cfg.side_swaps and amb) else None
+            res = db.query_points(pts, yaw, k=cfg.k, permutations=perms, place=True)
+            for b, _, _ in group:
+                sel = [i for i, o in enumerate(owner) if o == b]
+                out[b] = fu.best_distinct(res.indices[sel], res.distances[sel], res.poses[sel], cfg.k).to(
+                    self.model.template)
+        lap("lookup")
+        return out
+
+    def _local(self, active, obs):
+        """Local optimisation of the tracked streams from a constant-velocity prediction:
+        (streams (L,), GNState (L,) with Jacobians, ready to continue, scores (L,)) or None."""
+        cfg = self.config
+        tracked = [b for b in active if self.streams[b].pose is not None and cfg.mode != "database"]
+        if not tracked:
+            return None
+        pred = torch.stack([constant_velocity(self.streams[b].pose[None],
+                                              None if self.streams[b].before is None else self.streams[b].before[None],
+                                              cfg.prediction_gain)[0] for b in tracked])
+        tpl = lo.stack_templates([s.template for s in self.streams], tracked)
+        st = lo.gn_start(self.model, tpl, pred, cfg.local)
+        st = lo.gn_iterate(self.model, tpl, st, [obs[b] for b in tracked], cfg.local, cfg.local_iterations,
+                           keep_jacobian=True)
+        sc = fu.score_hypotheses(st.posed, torch.tensor(tracked), obs, cfg.fusion, self.vertex_spacing).score
+        return tracked, st, sc
+
+    def _standing(self, b: int, obs: lo.Observation) -> torch.Tensor:
+        """A standing calibration pose facing the camera, at the cloud (1, 31)."""
+        q = named_poses.calibration_pose(dtype=self.model.template.dtype)
+        q[0, 3] = camera_yaw(self.streams[b].camera)
+        root = self.streams[b].template.rest_joints[0, 0]
+        q[0, :2] = obs.centroid[:2] - root[:2]
+        return q
+
+    def _fuse(self, active, obs, hyps, local) -> list[tuple]:
+        """Hypotheses to refine: (stream, kind, pose (31,), local row or -1) rows.
+
+        Database poses (and, without a track, a standing pose) are re-placed at the cloud
+        and scored; with the local result they compete for the best score per stream (the
+        local result wins within ``switch_margin``). With ``fusion.refine_challenger`` the
+        best database pose is refined as well when the local result wins, and the refined
+        scores decide (a local minimum is left as soon as a database pose explains the
+        frame better after the same refinement)."""
+        cfg = self.config
+        poses, stream = [], []
+        for b in active:
+            cand = [hyps[b]] if b in hyps and hyps[b].shape[0] else []
+            if self.streams[b].pose is None and cfg.mode != "database":
+                cand.append(self._standing(b, obs[b]))
+            if cand:
+                c = torch.cat(cand)
+                poses.append(c)
+                stream += [b] * c.shape[0]
+        q = torch.cat(poses) if poses else torch.zeros(0, sk.NUM_DOF, dtype=self.model.template.dtype)
+        st = torch.tensor(stream, dtype=torch.long)
+        sc = torch.zeros(0, dtype=q.dtype)
+        if q.shape[0]:
+            tpl = lo.stack_templates([s.template for s in self.streams], st)
+            posed = lo.pose_body(self.model, tpl, q, vertex_slice=cfg.fusion.num_vertices)
+            q, shift = fu.replace_at_cloud(q, posed, st, obs, cfg.fusion.num_vertices)
+            sc = fu.score_hypotheses(posed.shifted(shift), st, obs, cfg.fusion, self.vertex_spacing).score
+        n_db = q.shape[0]
+        rows = torch.full((n_db,), -1, dtype=torch.long)
+        if local is not None:
+            tracked, ls, lsc = local
+            lst = torch.tensor(tracked, dtype=torch.long)
+            q, sc, st = torch.cat([q, ls.poses]), torch.cat([sc, lsc]), torch.cat([st, lst])
+            rows = torch.cat([rows, torch.arange(len(tracked))])
+        is_local = rows >= 0
+        pick = fu.select_best(sc, st, is_local, self.num_streams, cfg.fusion.switch_margin)
+        challenger = fu.select_best(sc, st, torch.zeros_like(is_local), self.num_streams, 0.0,
+                                    allowed=~is_local) if cfg.fusion.refine_challenger else None
+        out = []
+        for b in active:
+            s = self.streams[b]
+            picks = [int(pick[b])]
+            if challenger is not None and picks[0] >= 0 and is_local[picks[0]] and int(challenger[b]) >= 0:
+                picks.append(int(challenger[b]))
+            for i in picks:
+                if i < 0:
+                    continue
+                kind = "local" if is_local[i] else ("init" if s.pose is None else "database")
+                pose = q[i] if s.pose is None else unwrap_yaw(q[i][None], s.pose[None])[0]
+                out.append((b, kind, pose, int(rows[i])))
+        return out
+
+    def _refine(self, obs, cands, local):
+        """Refine the candidate rows and keep the best per stream: (streams (F,), poses (F, 31),
+        Posed (F,), scores (F,), kinds {stream: kind})."""
+        cfg = self.config
+        if not cands:
+            return [], None, None, None, {}
+        st = [c[0] for c in cands]
+        tpl = lo.stack_templates([s.template for s in self.streams], st)
+        o = [obs[b] for b in st]
+        if cfg.mode == "database":
+            q = torch.stack([c[2] for c in cands])
+            posed = lo.pose_body(self.model, tpl, q)
+        else:
+            cont = [i for i, c in enumerate(cands) if c[1] == "local"]
+            fresh = [i for i, c in enumerate(cands) if c[1] != "local"]
+            parts = []
+            if cont:
+                parts.append(local[1].rows(torch.tensor([cands[i][3] for i in cont])))
+            if fresh:
+                tf = lo.stack_templates([self.streams[st[i]].template for i in fresh])
+                parts.append(lo.gn_start(self.model, tf, torch.stack([cands[i][2] for i in fresh]), cfg.local))
+            state = lo.cat_states(parts) if len(parts) > 1 else parts[0]
+            state = state.rows(torch.argsort(torch.tensor(cont + fresh)))  # back to the order of cands
+            budget = {"init": cfg.init_iterations, "database": cfg.database_iterations, "local": cfg.refine_iterations}
+            state = self._iterate_rows(state, [budget[c[1]] for c in cands], st, o)
+            q, posed = state.poses, state.posed
+        sc = fu.score_hypotheses(posed, torch.arange(len(cands)), o, cfg.fusion, self.vertex_spacing).score
+        is_local = torch.tensor([c[1] == "local" for c in cands])
+        pick = fu.select_best(sc, torch.tensor(st), is_local, self.num_streams, cfg.fusion.switch_margin)
+        keep = [int(pick[b]) for b in sorted(set(st))]
+        kinds = {cands[i][0]: cands[i][1] for i in keep}
+        ki = torch.tensor(keep)
+        return [cands[i][0] for i in keep], q[ki], posed.rows(ki), sc[ki], kinds
+
+    def _iterate_rows(self, state: lo.GNState, its: list[int], streams: list[int], o: list) -> lo.GNState:
+        """Run ``its[i]`` GN iterations on row i of ``state``: all rows together while they last."""
+        done = 0
+        rows = list(range(len(its)))
+        for level in sorted(set(its)):
+            n = level - done
+            active = [i for i in rows if its[i] >= level]
+            if n > 0 and active:
+                at = torch.tensor(active)
+                tm = lo.stack_templates([self.streams[streams[i]].template for i in active])
+                sub = state if len(active) == len(rows) else state.rows(at)
+                more = any(its[i] > level for i in active)
+                sub = lo.gn_iterate(self.model, tm, sub, [o[i] for i in active], self.config.local, n,
+                                    keep_jacobian=more)
+                state = sub if len(active) == len(rows) else _merge_rows(state, sub, at, keep_jacobian=more)
+            done = level
+        return state
+
+    def _outputs(self, run, obs, final, t, lap, t_start) -> list[TrackResult | None]:
+        cfg, B = self.config, self.num_streams
+        done, q_final, posed, scores, kinds = final
+        row = {b: i for i, b in enumerate(done)}
+        rest_pose = named_poses.rest_pose(1, self.model.template.dtype)[0]
+        q = torch.stack([q_final[row[b]] if b in row else
+                         (self.streams[b].pose if self.streams[b].pose is not None else rest_pose) for b in run])
+        smooth = []
+        for i, b in enumerate(run):
+            s = self.streams[b]
+            if kinds.get(b, "lost") != "local":
+                s.filter.reset()  # a jump or no track: never drag the old pose along
+            smooth.append(s.filter(q[i:i + 1], 1.0 / cfg.fps)[0])
+        smooth = torch.stack(smooth)
+        tpl = lo.stack_templates([s.template for s in self.streams], run)
+        if cfg.smoothing.enabled or len(row) < len(run):
+            k = self.model._kinematics(tpl.rest_joints, smooth)[0]
+            joints, T = k.positions, kin.skinning_transforms(k, tpl.rest_joints.expand_as(k.positions))
+        else:
+            joints, T = posed.joints, posed.transforms
+        verts = None
+        if cfg.return_vertices:
+            rest = torch.stack([self.streams[b].rest_vertices for b in run])
+            verts = kin.blend_skin(rest, T, self.model.dense_weights.to(T.dtype))
+        results: list[TrackResult | None] = [None] * B
+        for i, b in enumerate(run):
+            score = float(scores[row[b]]) if b in row else float("nan")
+            results[b] = self._result(b, obs[b], smooth[i], joints[i], None if verts is None else verts[i],
+                                      kinds.get(b, "lost"), score, b in row)
+        lap("output")
+        total = (time.perf_counter() - t_start) * 1e3
+        timings = StageTimings(**{f"{k_}_ms": v_ for k_, v_ in t.items()}, total_ms=total)
+        return [None if r is None else replace(r, timings=timings) for r in results]
+
+    def _result(self, b, ob, pose, joints_m, verts_m, source, score, tracked) -> TrackResult:
+        """Update stream b's state and build its result from its model-space pose (31,),
+        joints (J, 3) and vertices (P, 3) or None."""
+        cfg, s = self.config, self.streams[b]
+        lost = not tracked
+        if tracked:
+            s.before, s.pose = (s.pose if source == "local" else None), pose.detach().clone()
+            s.bad = s.bad + 1 if score > cfg.lost_score else 0
+            if s.bad == 0:
+                lvl = s.score_level
+                s.score_level = score if lvl is None else lvl + 0.1 * (min(score, 2.0 * lvl) - lvl)
+            if s.bad >= cfg.lost_after:
+                s.pose, s.before, lost = None, None, True
+            s.centre = s.space.to_world(joints_m[0])
+        else:
+            s.pose, s.before, s.bad, s.score_level = None, None, 0, None
+        conf = 0.0 if lost else float(fu.confidence_from_score(torch.tensor(score), cfg.fusion))
+        if tracked or s.held is None:
+            joints = s.space.to_world(joints_m)
+            pose_w = pose.clone()
+            pose_w[:3] += joints[0] - joints_m[0]
+            v = None if verts_m is None or not tracked else s.space.to_world(verts_m)
+        else:
+            pose_w, joints, v = s.held.pose, s.held.joints, None
+        res = TrackResult(s.frame, pose_w.detach(), joints.detach(), None if v is None else v.detach(), conf, lost,
+                          score, source if tracked else "lost", 0 if ob is None else int(ob.points.shape[0]),
+                          StageTimings())
+        if tracked:
+            s.held = res
+        s.frame += 1
+        return res
+
+
+@contextlib.contextmanager
+def _threads(n: int | None):
+    """Run with ``n`` torch threads, then restore. The tracker's tensors are small: on a shared
+    2-core machine a second OpenMP thread mostly waits for the first (measured 5-10x slower
+    per frame under load), so one thread is the default."""
+    before = torch.get_num_threads()
+    if n is not None and n != before:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if n is not None and n != before:
+            torch.set_num_threads(before)
+
+
+def _merge_rows(state: lo.GNState, extra: lo.GNState, rows: torch.Tensor, keep_jacobian: bool = False) -> lo.GNState:
+    """``state`` with rows ``rows`` replaced by ``extra``. Rows that are not replaced keep their
+    Jacobians only with ``keep_jacobian`` (then ``extra`` must carry them too)."""
+    def put(a, b):
+        out = a.clone()
+        out[rows] = b
+        return out
+
+    posed = lo.Posed(*(None if a is None or b is None else put(a, b) for a, b in zip(state.posed, extra.posed)))
+    if not keep_jacobian:
+        posed = posed._replace(jacobian=None)
+    return lo.GNState(put(state.poses, extra.poses), posed, put(state.mu, extra.mu),
+                      put(state.ref, extra.ref), put(state.energy, extra.energy))
+
+
+def _check_database(database, actor: Actor) -> None:
+    from .database import rest_checksum
+
+    if database is None:
+        raise TorchtrackError("the tracker needs a pose database (build one with `torchtrack build-db`)")
+    if database.actor_name != actor.name or database.actor_checksum != rest_checksum(actor.rest_vertices):
+        raise TorchtrackError(f"the pose database was built for actor {database.actor_name!r}, not for "
+                              f"{actor.name!r}; build one for this actor")
+
+
+class Tracker:
+    """A single-stream tracker: ``Tracker(model, actor, database, camera, config)``.
+
+    ``step(depth (H, W) metres) -> TrackResult``; ``reset(actor=None, camera=None, database=None)``.
+    It is a :class:`BatchTracker` of one stream, so both give the same results.
+    """
+
+    batch_class = BatchTracker
+
+    def __init__(self, model, actor: Actor, database, camera: PinholeCamera, config: TrackerConfig = TrackerConfig()):
+        self.batch = self.batch_class(model, [actor], [database], [camera], config)
+
+    @property
+    def config(self) -> TrackerConfig:
+        return self.batch.config
+
+    @property
+    def actor(self) -> Actor:
+        """The body the tracker poses (the mean body for the baseline)."""
+        return self.batch.streams[0].actor
+
+    def step(self, depth: torch.Tensor) -> TrackResult:
+        return self.batch.step([depth])[0]
+
+    def reset(self, actor: Actor | None = None, camera: PinholeCamera | None = None, database=None) -> None:
+        self.batch.reset(0, actor=actor, camera=camera, database=database)
+
+
+TRACKER_KINDS = ("personalised", "baseline", "local_only", "db_only")
+
+
+def create_tracker(kind: str, model, actor: Actor, database, camera: PinholeCamera,
+                   config: TrackerConfig | None = None, **overrides):
+    """A tracker by name: "personalised" (full), "baseline" (Baak-style mean body, database of the
+    mean body), "local_only" (ablation c), "db_only" (ablation d). ``overrides`` replace config fields."""
+    cfg = config or TrackerConfig()
+    if kind == "baseline":
+        from .baseline import BaselineTracker
+
+        return BaselineTracker(model, actor, database, camera, replace(cfg, **overrides))
+    modes = {"personalised": "full", "local_only": "local", "db_only": "database"}
+    if kind not in modes:
+        raise TorchtrackError(f"tracker kind must be one of {TRACKER_KINDS}, got {kind!r}")
+    return Tracker(model, actor, database, camera, replace(cfg, mode=modes[kind], **overrides))
