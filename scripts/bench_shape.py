@@ -60,7 +60,7 @@ def calibration_frame(model, rest: torch.Tensor, yaw: float, camera, seed: int, 
     if perturb_deg > 0:
         g = torch.Generator().manual_seed(1000 + seed)
         for name in PERTURBED_DOFS:
-            pose[0, sk.dof_index(name)] += math.radians(perturb_deg) * (2 * torch.rand(1, generator=g) - 1)
+            pose[0, sk.dof_index(name)] += math.radians(perturb_deg) * float(2 * torch.rand(1, generator=g) - 1)
         lo, hi = sk.dof_limits()
         pose = torch.maximum(torch.minimum(pose, hi), lo)
     verts = model.pose_rest(rest[None], pose).vertices
@@ -96,10 +96,159 @@ def shape_error_local(model, est_rest: torch.Tensor, gt_rest: torch.Tensor, iter
 
 
 def shape_error(model, est_rest: torch.Tensor, gt_rest: torch.Tensor) -> tuple[float, str]:
-    """(error metres, which implementation) -- torchtrack.evaluate's when it exists."""
+    """(error metres, which implementation): torchtrack.evaluate's shape_v2v_error when it
+    exists, else the local pose compensation above."""
     try:
-        from torchtrack.evaluate import shape_error as ev  # type: ignore[attr-defined]
+        from torchtrack.evaluate import shape_v2v_error
     except ImportError:
         return shape_error_local(model, est_rest, gt_rest), "local pose compensation (scripts/bench_shape.py)"
-    r = ev(model, est_rest, gt_rest)
-    return float(getattr(r, "mean", r)), "torchtrack.evaluate.shape_error"
+    return float(shape_v2v_error(model, est_rest, gt_rest).mean), "torchtrack.evaluate.shape_v2v_error"
+
+
+# ------------------------------------------------------------------------ our fit
+def run_fit(model, frames, camera, views, config: FitConfig, gt_rest: torch.Tensor) -> dict:
+    t0, c0 = time.perf_counter(), time.process_time()
+    r = fit_shape(frames, camera, views, model=model, config=config)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    err, _ = shape_error(model, model.rest_vertices(r.shape[None])[0], gt_rest)
+    return {"v2v_error_mm": 1000 * err, "fit_time_s": wall, "cpu_time_s": cpu, "residual_mean_mm": r.residual_mean_mm,
+            "residual_p97_mm": r.residual_p97_mm, "icp_rounds": r.rounds, "iterations": r.iterations,
+            "converged": r.converged, "_result": r}
+
+
+# ------------------------------------------------------------- plain-PyTorch baseline
+def adam_baseline(model, frames, camera, views, gt_rest: torch.Tensor, our_time_s: float, *,
+                  iterations: int = 1500, max_seconds: float = 90.0, points: int = 2000, lr: float = 0.01,
+                  every: int = 25, shape_prior: float = 1e-6) -> dict:
+    """What a user would write: autograd + Adam on a symmetric point-to-point chamfer loss.
+
+    Same model, same initial poses, the same segmented clouds, visible vertices from the same
+    z-buffer test (re-evaluated every ``every`` iterations), ``points`` random cloud points
+    and visible vertices per frame per iteration, torch.cdist, squared distances, the same
+    Tikhonov prior. Error checkpoints every ``every`` iterations (evaluation time excluded).
+    """
+    from torchtrack.fit.shape_fit import _view_yaw, frame_cloud, initial_pose
+
+    cfg = FitConfig()
+    clouds = [frame_cloud(f, camera, k) for k, f in enumerate(frames)]
+    pose0 = torch.cat([initial_pose(model, c, _view_yaw(v, c.camera)[1]) for c, v in zip(clouds, views)])
+    shape = torch.zeros(1, model.num_components, requires_grad=True)
+    pose = pose0.clone().requires_grad_(True)
+    opt = torch.optim.Adam([shape, pose], lr=lr)
+    g = torch.Generator().manual_seed(0)
+    K = len(frames)
+    elapsed, curve, vis = 0.0, [], None
+    for it in range(iterations + 1):
+        if it % every == 0:
+            err, _ = shape_error(model, model.rest_vertices(shape.detach())[0], gt_rest)
+            curve.append((elapsed, it, 1000 * err))
+            if it == iterations or elapsed > max_seconds:
+                break
+        t0 = time.perf_counter()
+        out = model(shape.expand(K, -1), pose)
+        if vis is None or it % every == 0:
+            vis = [visible_vertices(out.vertices[k:k + 1], out.normals[k:k + 1], model.faces, c.camera)[0]
+                   for k, c in enumerate(clouds)]
+        loss = 0.5 * shape_prior * (shape ** 2).sum()
+        for k, c in enumerate(clouds):
+            v = out.vertices[k][vis[k]]
+            v = v[torch.randperm(v.shape[0], generator=g)[:points]]
+            q = c.points[torch.randperm(c.points.shape[0], generator=g)[:points]]
+            d = torch.cdist(v, q) ** 2
+            loss = loss + 0.5 * (d.min(1).values.mean() + d.min(0).values.mean())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        elapsed += time.perf_counter() - t0
+    at_ours = [e for t, _, e in curve if t <= our_time_s]
+    return {"error_at_our_time_mm": at_ours[-1] if at_ours else curve[0][2], "our_time_s": our_time_s,
+            "final_error_mm": curve[-1][2], "best_error_mm": min(e for _, _, e in curve),
+            "final_time_s": curve[-1][0], "iterations": curve[-1][1],
+            "curve": [{"time_s": t, "iteration": i, "v2v_error_mm": e} for t, i, e in curve]}
+
+
+# ---------------------------------------------------------------------------- main
+SECTIONS = ("two_view", "floor", "perturbed", "single_view", "four_views", "adam")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1: the machine is shared)")
+    ap.add_argument("--actors", nargs="+", default=list(ACTORS))
+    ap.add_argument("--sections", nargs="+", default=list(SECTIONS), choices=SECTIONS)
+    ap.add_argument("--seed", type=int, default=0, help="noise seed offset")
+    ap.add_argument("--adam-iterations", type=int, default=1500)
+    ap.add_argument("--adam-seconds", type=float, default=90.0)
+    ap.add_argument("--out", default=None, help="JSON path (default bench/shape.json)")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    load_before = os.getloadavg()
+    model = BodyModel.load(num_components=13)
+    cam = benchmark_camera()
+    config = FitConfig(check=False)
+    impl = shape_error(model, model.template, model.template)[1]
+    rows, results = [], {s: {} for s in args.sections}
+    for ai, actor in enumerate(args.actors):
+        gt = model.actor_vertices(actor)
+        seed = 10 * ai + args.seed
+        front_back = [calibration_frame(model, gt, 0.0, cam, seed), calibration_frame(model, gt, math.pi, cam, seed + 1)]
+        base = None
+        if "two_view" in args.sections or "adam" in args.sections:
+            base = run_fit(model, front_back, cam, ["front", "back"], config, gt)
+            if "two_view" in args.sections:
+                results["two_view"][actor] = base
+        if "floor" in args.sections:
+            err, _ = shape_error(model, model.rest_vertices(model.project_shape(gt[None], 13))[0], gt)
+            results["floor"][actor] = {"v2v_error_mm": 1000 * err}
+        if "perturbed" in args.sections:
+            frames = [calibration_frame(model, gt, 0.0, cam, seed, perturb_deg=20.0),
+                      calibration_frame(model, gt, math.pi, cam, seed + 1, perturb_deg=20.0)]
+            results["perturbed"][actor] = run_fit(model, frames, cam, ["front", "back"], config, gt)
+        if "single_view" in args.sections:
+            results["single_view"][actor] = run_fit(model, front_back[:1], cam, ["front"], config, gt)
+        if "four_views" in args.sections:
+            yaws = [0.0, math.pi / 2, math.pi, 3 * math.pi / 2]
+            frames = [calibration_frame(model, gt, y, cam, seed + i) for i, y in enumerate(yaws)]
+            results["four_views"][actor] = run_fit(model, frames, cam, yaws, config, gt)
+        if "adam" in args.sections:
+            results["adam"][actor] = adam_baseline(model, front_back, cam, ["front", "back"], gt,
+                                                   base["fit_time_s"], iterations=args.adam_iterations,
+                                                   max_seconds=args.adam_seconds)
+        for sec in args.sections:
+            rec = results[sec].get(actor)
+            if rec is None:
+                continue
+            rec.pop("_result", None)
+            rows.append({"section": sec, "actor": actor, **{k: v for k, v in rec.items() if k != "curve"}})
+            print(f"{sec:12s} {actor}: " + ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
+                                                       for k, v in rec.items() if k != "curve"), flush=True)
+    summary = {}
+    for sec in args.sections:
+        recs = list(results[sec].values())
+        keys = [k for k in recs[0] if isinstance(recs[0][k], (int, float)) and not isinstance(recs[0][k], bool)]
+        summary[sec] = {f"mean_{k}": sum(r[k] for r in recs) / len(recs) for k in keys}
+        rows.append({"section": sec, "actor": "mean", **summary[sec]})
+    if "two_view" in summary:
+        for sec in ("perturbed", "single_view", "four_views"):
+            if sec in summary:
+                summary[sec]["delta_vs_two_view_mm"] = (summary[sec]["mean_v2v_error_mm"]
+                                                        - summary["two_view"]["mean_v2v_error_mm"])
+    cols = ["section", "actor", "v2v_error_mm", "mean_v2v_error_mm", "fit_time_s", "mean_fit_time_s",
+            "mean_cpu_time_s", "residual_p97_mm", "error_at_our_time_mm", "mean_error_at_our_time_mm",
+            "final_error_mm", "mean_final_error_mm", "mean_final_time_s"]
+    cols = [c for c in cols if any(c in r for r in rows)]
+    print()
+    print_table(rows, cols)
+    doc = {"actors": list(args.actors), "camera": "kinect_v1 640x480 at (0, -2.6, 1.0) looking +Y, room, "
+                                                   "KinectV1Noise()", "shape_error": impl,
+           "threads": args.threads, "loadavg_before": load_before, "loadavg_after": os.getloadavg(),
+           "targets": {"two_view_mean_v2v_error_mm": 8.0, "paper_two_view_mm": 10.1, "fit_time_s": 5.0,
+                       "robustness_delta_mm": 3.0},
+           "summary": summary, "per_actor": results}
+    path = write_json("shape", doc, args.out)
+    print(f"\nwrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -181,22 +181,22 @@ def recovery(model, actor, db, threads: int) -> dict:
              "cut_to_unrelated_pose": ([dA[t] for t in range(30)] + [dB[t] for t in range(dB.shape[0])],
                                        [jA[t] for t in range(30)] + [jB[t] for t in range(dB.shape[0])], 30)}
     for name, (frames, truth, event) in cases.items():
-        tr = Tracker(model, actor, db, cam, cfg)
-        errs, lost, conf = [], [], []
-        for f, j in zip(frames, truth):
-            r = tr.step(f)
-            lost.append(bool(r.lost))
-            conf.append(r.confidence)
-            errs.append(float("nan") if j is None else error_mm(r, j))
-        before = float(np.median(errs[10:30]))
-        normal = max(1.5 * before, before + 10.0)
-        after = errs[event:]
-        out[name] = {"normal_error_mm": before, "threshold_mm": normal,
-                     "frames_to_recover": frames_to_recover(after, normal),
-                     "errors_after_mm": [round(e, 1) for e in after[:10]],
-                     "lost_flags_during_event": lost[30:event] if event > 30 else [],
-                     "confidence_during_event": conf[30:event] if event > 30 else [],
-                     "error_late_mm": float(np.median(after[10:]))}
+        for kind in ("personalised", "local_only"):
+            tr = create_tracker(kind, model, actor, None if kind == "local_only" else db, cam, cfg)
+            errs, lost, conf = [], [], []
+            for f, j in zip(frames, truth):
+                r = tr.step(f)
+                lost.append(bool(r.lost))
+                conf.append(round(r.confidence, 3))
+                errs.append(float("nan") if j is None else error_mm(r, j))
+            before = float(np.median(errs[10:30]))
+            normal = max(1.5 * before, before + 10.0)
+            after = errs[event:]
+            out[f"{name}_{kind}"] = {
+                "case": name, "tracker": kind, "normal_error_mm": before, "threshold_mm": normal,
+                "frames_to_recover": frames_to_recover(after, normal), "errors_after_mm": [round(e, 1) for e in after[:10]],
+                "lost_flags_during_event": lost[30:event], "confidence_during_event": conf[30:event],
+                "error_late_mm": float(np.median(after[10:]))}
     return out
 
 
@@ -299,8 +299,9 @@ def main() -> None:
                                                         "aggregate_fps_sequential_singles"])
     if "recovery" not in args.skip:
         results["recovery"] = recovery(model, m1, db, args.threads)
-        bench_report.print_table([{"case": k, **v} for k, v in results["recovery"].items()],
-                                 ["case", "normal_error_mm", "threshold_mm", "frames_to_recover", "error_late_mm"])
+        bench_report.print_table(list(results["recovery"].values()),
+                                 ["case", "tracker", "normal_error_mm", "threshold_mm", "frames_to_recover",
+                                  "error_late_mm"])
     if "memory" not in args.skip:
         results["memory"] = memory(model, m1, db, args.memory_frames, args.threads)
         bench_report.print_table([results["memory"]], ["frames", "rss_growth_mb_after_1000_frames", "peak_rss_mb",

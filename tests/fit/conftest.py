@@ -11,6 +11,15 @@ from torchtrack.sensor.camera import camera_preset, look_at
 from fit_helpers import NEAR_EYE, NEAR_TARGET, render_frames
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """These tests run many small ops; one thread avoids OpenMP oversubscription on shared CPUs."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session")
 def model13():
     return BodyModel.load(num_components=13)
@@ -26,11 +35,16 @@ def span_case(model13, near_camera):
     """A body inside the 13-component span (phi ~ N(0, 1)), its front/back frames and the fit."""
     from torchtrack.fit import FitConfig, fit_shape
 
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # session fixtures run outside the per-test one_thread fixture
     phi = torch.randn(1, 13, generator=torch.Generator().manual_seed(2))
     frames = render_frames(model13, phi, near_camera)
     base = FitConfig()
     # noise-free data: no pose prior, a negligible shape prior, no floor in the scene
     config = dataclasses.replace(base, check=False, pose_prior=0.0, segment_kwargs=dict(floor=None),
                                  solver=dataclasses.replace(base.solver, shape_prior=1e-9))
-    result = fit_shape(frames, near_camera, ["front", "back"], model=model13, config=config)
+    try:
+        result = fit_shape(frames, near_camera, ["front", "back"], model=model13, config=config)
+    finally:
+        torch.set_num_threads(threads)
     return phi, frames, result

@@ -58,10 +58,27 @@ def test_gradient_matches_autograd(setup):
         rows = jacobian_rows(Jv, res0, p, lay)
         ne = normal_equations(rows, res0, w)
         assert torch.allclose(ne.g, g_auto, rtol=1e-9, atol=1e-14), (ne.g - g_auto).abs().max()
-        # Gauss-Newton matrix: rows are the autograd Jacobian of the residual values
+
+
+@pytest.mark.slow
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # torch's vectorised forward-mode jacobian
+def test_gauss_newton_matrix_matches_autograd(setup):
+    """Rows are the autograd Jacobian of the residual values, H = J^T W J (minutes: full jacobian)."""
+    m, state, out, pairs = setup
+    S = state.shape.shape[1]
+    for k, p in enumerate(pairs):
+        lay = row_layout(p)
+        x = torch.cat([state.shape[0], state.poses[k]])
+        w = p.weights[lay.pair] * 1.7
+        jac = m.jacobian(state.shape, state.poses[k:k + 1], p.vertex_ids)
+        Jv = torch.cat([jac.vertices_shape[0], jac.vertices_pose[0]], -1)
+        res0 = residuals(pair_points(out.vertices[k], p), pair_normals(out.normals[k], p), p, lay)
+        rows = jacobian_rows(Jv, res0, p, lay)
+        ne = normal_equations(rows, res0, w)
         J_auto = torch.autograd.functional.jacobian(
             lambda y: residuals(pair_points(m(y[None, :S], y[None, S:]).vertices[0], p),
-                                pair_normals(out.normals[k], p), p, lay).values, x.detach())
+                                pair_normals(out.normals[k], p), p, lay).values, x,
+            vectorize=True, strategy="forward-mode")
         assert torch.allclose(rows, J_auto, rtol=1e-8, atol=1e-12)
         assert torch.allclose(ne.H, (J_auto * w[:, None]).T @ J_auto, rtol=1e-8, atol=1e-14)
 

@@ -73,7 +73,7 @@ def test_point_cloud_input_matches_depth_input(span_case, model13, near_camera):
                   config=dataclasses.replace(cfg, segment_kwargs=dict(floor=None)))
     assert a.clouds[0].pixels is None and b.clouds[0].pixels is not None
     assert torch.allclose(a.shape, b.shape, atol=1e-4)
-    assert float((a.shape - phi[0]).abs().max()) < 0.3  # only the coarse levels ran
+    assert a.residual_p97_mm < 3.0  # only the coarse levels ran
 
 
 def test_view_is_guessed(model13, near_camera):

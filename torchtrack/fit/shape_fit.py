@@ -464,6 +464,9 @@ def fit_shape(frames: Sequence, camera: PinholeCamera | Sequence[PinholeCamera |
     views = [None] * len(frames) if views is None else list(views)
     if len(views) != len(frames):
         raise TorchtrackError(f"{len(frames)} frames but {len(views)} views")
+    for v in views:
+        if v is not None and not isinstance(v, (int, float)) and v not in ("front", "back"):
+            raise TorchtrackError(f"view must be 'front', 'back', a yaw in radians or None, got {v!r}")
     model = BodyModel.load(num_components=config.num_components) if model is None else model
     if model.num_components < config.num_components:
         raise TorchtrackError(f"the body model has {model.num_components} components, "

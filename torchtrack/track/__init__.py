@@ -14,3 +14,10 @@ __all__ = ["DB_FORMAT_VERSION", "PoseDatabase", "PoseLookup", "PoseSet", "candid
            "feature_vertex_ids", "features_from_points", "place_poses", "posed_effectors",
            "side_swap_permutations", "ExtremaLabels", "GeodesicExtrema", "geodesic_extrema",
            "label_by_reference", "label_extrema", "FeatureIndex", "Neighbours"]
+
+# The tracker (issue 7): appended by the tracker's author.
+from .baseline import BaselineBatchTracker, BaselineTracker  # noqa: E402
+from .tracker import BatchTracker, StageTimings, Tracker, TrackerConfig, TrackResult, create_tracker  # noqa: E402
+
+__all__ += ["BaselineBatchTracker", "BaselineTracker", "BatchTracker", "StageTimings", "Tracker", "TrackerConfig",
+            "TrackResult", "create_tracker"]

@@ -9,7 +9,9 @@ stream of a batch shares them and the pose Jacobian is one batched call):
 * mesh -> cloud pairs: ``num_mesh`` visible tracking vertices, each with its nearest
   cloud point (a :class:`~torchtrack.fit.correspondences.CloudIndex` k-d tree);
 * cloud -> mesh pairs: ``num_cloud`` random cloud points, each with its nearest visible
-  tracking vertex.
+  tracking vertex (as in the paper; ``cloud_to_hidden`` also admits vertices hidden
+  behind the observed surface, so that a limb that slipped behind the torso can be
+  pulled back out; measured neutral on the synthetic clips, so off by default).
 
 A pair is point-to-point when it is farther apart than tau = 15 mm, else
 point-to-plane along the vertex normal (Eq. 4). Every pair contributes three rows,
@@ -21,8 +23,8 @@ direction's weights sum to 1 (a mean squared distance per direction, as in
 are dropped.
 
 Visibility of a tracking vertex: its normal faces the camera and, projected into the
-segmented depth image, it is not hidden behind an observed surface by more than
-``occlusion_tol`` (projective test against the observation; cheaper than a z-buffer
+segmented depth image, it falls inside the image and is not hidden behind an observed
+surface by more than ``occlusion_tol`` (projective test against the observation; cheaper than a z-buffer
 and right where the model's own occluders are wrong).
 
 Step control (per stream, no host sync): Levenberg-Marquardt damping ``mu``; the
@@ -97,6 +99,7 @@ class LocalOptConfig:
     damping_up: float = 4.0
     damping_down: float = 0.4
     occlusion_tol: float = 0.06
+    cloud_to_hidden: bool = False
     limits: bool = True
 
 
@@ -331,9 +334,12 @@ def pose_body(model, template: BodyTemplate, pose: torch.Tensor, jacobian: bool 
     return Posed(v, n, k.positions, T, jac)
 
 
-def visible_mask(vertices: torch.Tensor, normals: torch.Tensor, obs: Observation, tol: float) -> torch.Tensor:
-    """Visible tracking vertices (..., M) bool of one stream: facing the camera and not hidden
-    behind the observed surface by more than ``tol`` (vertices, normals (..., M, 3) model space)."""
+def visible_mask(vertices: torch.Tensor, normals: torch.Tensor, obs: Observation, tol: float,
+                 occlusion: bool = True) -> torch.Tensor:
+    """Visible tracking vertices (..., M) bool of one stream: facing the camera, inside the image
+    (a part beyond the image border is not observed, so it must not be pulled into view) and
+    not hidden behind the observed surface by more than ``tol`` (vertices, normals (..., M, 3)
+    model space). ``occlusion=False`` skips the hidden test."""
     facing = ((vertices - obs.camera_position.to(vertices)) * normals).sum(-1) < 0
     proj = obs.camera.project(obs.space.to_world(vertices))
     uv = proj.pixels.round().long()
@@ -341,8 +347,10 @@ def visible_mask(vertices: torch.Tensor, normals: torch.Tensor, obs: Observation
     u, v = uv[..., 0], uv[..., 1]
     inside = (u >= 0) & (u < W) & (v >= 0) & (v < H) & (proj.depth > 0)
     seen = obs.depth.to(vertices)[v.clamp(0, H - 1), u.clamp(0, W - 1)]
-    hidden = inside & (seen > 0) & (seen < proj.depth - tol)
-    return facing & ~hidden
+    if not occlusion:
+        return facing & inside
+    hidden = (seen > 0) & (seen < proj.depth - tol)
+    return facing & inside & ~hidden
 
 
 class PairBatch(NamedTuple):
@@ -410,9 +418,13 @@ def make_pairs(posed: Posed, observations: Sequence[Observation], cfg: LocalOptC
         ci = _sample(len(o.index), n_c, o.generator)
         pts[b, :ci.numel()] = o.points[ci].to(pts)
         have[b, :ci.numel()] = True
-    vc = nearest_rows(pts, v, vis)  # (B, n_c)
+    cand = vis
+    if cfg.cloud_to_hidden:
+        cand = torch.stack([visible_mask(v[b], posed.normals[b], o, cfg.occlusion_tol, occlusion=False)
+                            for b, o in enumerate(observations)])
+    vc = nearest_rows(pts, v, cand)  # (B, n_c)
     dc = (pts - _gather(v, vc)).norm(dim=-1)
-    dc = torch.where(have & vis.any(1, keepdim=True), dc, torch.full_like(dc, float("inf")))
+    dc = torch.where(have & cand.any(1, keepdim=True), dc, torch.full_like(dc, float("inf")))
     ok_m, ok_c = dm <= cfg.max_distance, dc <= cfg.max_distance
     w_m = ok_m.to(dt) * cfg.mesh_weight / ok_m.sum(1, keepdim=True).clamp_min(1)
     w_c = ok_c.to(dt) * cfg.cloud_weight / ok_c.sum(1, keepdim=True).clamp_min(1)

@@ -31,9 +31,13 @@ Per frame and stream (:meth:`BatchTracker.step`; streams are batched stage by st
    optional one-euro smoothing of the output (the tracking state stays unfiltered).
 
 Lost track: no person in the frame gives ``lost=True``, confidence 0 and the last
-pose held; a final score above ``lost_score`` for ``lost_after`` frames drops the
-track too. Without a track the next frame re-initialises from the database (plus a
-standing pose facing the camera) with ``init_iterations``.
+pose held, and drops the track: when somebody is seen again the tracker
+re-initialises from the database plus standing poses (facing the camera and turned
+by ``init_yaws``) with ``init_iterations``. A final score above ``lost_score`` for
+``lost_after`` frames in a row also reports ``lost=True`` (confidence 0), while the
+local track continues and the database is queried on every frame until the score
+recovers (discarding a partly right track for a worse re-initialisation was measured
+to be worse on poses the database does not cover).
 
 Ablations (``TrackerConfig.mode``): "full"; "local" (local optimisation alone, started
 from a standing pose); "database" (database lookup and scoring alone, no optimisation).
@@ -91,6 +95,7 @@ class TrackerConfig:
     refine_iterations: int = 1
     database_iterations: int = 3
     init_iterations: int = 6
+    init_yaws: tuple[float, ...] = (1.5708, -1.5708, 3.1416)
     prediction_gain: float = 0.5
     process_width: int | None = 320
     max_cloud_points: int = 2500
@@ -103,7 +108,7 @@ class TrackerConfig:
     side_swaps: bool = True
     lookup_every: int = 6
     lookup_ratio: float | None = 1.25
-    lost_score: float = 0.08
+    lost_score: float = 0.05
     lost_after: int = 3
     return_vertices: bool = True
     threads: int | None = 1  # torch intra-op threads while stepping (None: leave torch's setting)
@@ -313,7 +318,8 @@ class BatchTracker:
         out = []
         for b in active:
             s = self.streams[b]
-            due = s.since_lookup + 1 >= cfg.lookup_every or b not in score or s.score_level is None
+            due = (s.since_lookup + 1 >= cfg.lookup_every or b not in score or s.score_level is None
+                   or s.bad > 0)
             if due or score[b] > cfg.lookup_ratio * s.score_level:
                 out.append(b)
         for b in active:
@@ -375,11 +381,13 @@ class BatchTracker:
         return tracked, st, sc
 
     def _standing(self, b: int, obs: lo.Observation) -> torch.Tensor:
-        """A standing calibration pose facing the camera, at the cloud (1, 31)."""
-        q = named_poses.calibration_pose(dtype=self.model.template.dtype)
-        q[0, 3] = camera_yaw(self.streams[b].camera)
+        """Standing calibration poses at the cloud (Y, 31), facing the camera and turned by the
+        ``init_yaws`` (radians; a person may re-enter the view side-on or from behind)."""
+        yaws = torch.tensor((0.0, *self.config.init_yaws), dtype=self.model.template.dtype)
+        q = named_poses.calibration_pose(dtype=self.model.template.dtype).expand(yaws.shape[0], -1).clone()
+        q[:, 3] = camera_yaw(self.streams[b].camera) + yaws
         root = self.streams[b].template.rest_joints[0, 0]
-        q[0, :2] = obs.centroid[:2] - root[:2]
+        q[:, :2] = obs.centroid[:2] - root[:2]
         return q
 
     def _fuse(self, active, obs, hyps, local) -> list[tuple]:
@@ -532,7 +540,7 @@ class BatchTracker:
                 lvl = s.score_level
                 s.score_level = score if lvl is None else lvl + 0.1 * (min(score, 2.0 * lvl) - lvl)
             if s.bad >= cfg.lost_after:
-                s.pose, s.before, lost = None, None, True
+                lost = True  # flagged, but the local track goes on next to a lookup on every frame
             s.centre = s.space.to_world(joints_m[0])
         else:
             s.pose, s.before, s.bad, s.score_level = None, None, 0, None
