@@ -118,7 +118,7 @@ def run_fit(model, frames, camera, views, config: FitConfig, gt_rest: torch.Tens
 
 # ------------------------------------------------------------- plain-PyTorch baseline
 def adam_baseline(model, frames, camera, views, gt_rest: torch.Tensor, our_time_s: float, *,
-                  iterations: int = 1500, max_seconds: float = 90.0, points: int = 2000, lr: float = 0.01,
+                  iterations: int = 2000, max_seconds: float = 90.0, points: int = 2000, lr: float = 0.003,
                   every: int = 25, shape_prior: float = 1e-6) -> dict:
     """What a user would write: autograd + Adam on a symmetric point-to-point chamfer loss.
 
@@ -129,7 +129,6 @@ def adam_baseline(model, frames, camera, views, gt_rest: torch.Tensor, our_time_
     """
     from torchtrack.fit.shape_fit import _view_yaw, frame_cloud, initial_pose
 
-    cfg = FitConfig()
     clouds = [frame_cloud(f, camera, k) for k, f in enumerate(frames)]
     pose0 = torch.cat([initial_pose(model, c, _view_yaw(v, c.camera)[1]) for c, v in zip(clouds, views)])
     shape = torch.zeros(1, model.num_components, requires_grad=True)
@@ -177,7 +176,7 @@ def main(argv=None) -> int:
     ap.add_argument("--actors", nargs="+", default=list(ACTORS))
     ap.add_argument("--sections", nargs="+", default=list(SECTIONS), choices=SECTIONS)
     ap.add_argument("--seed", type=int, default=0, help="noise seed offset")
-    ap.add_argument("--adam-iterations", type=int, default=1500)
+    ap.add_argument("--adam-iterations", type=int, default=2000)
     ap.add_argument("--adam-seconds", type=float, default=90.0)
     ap.add_argument("--out", default=None, help="JSON path (default bench/shape.json)")
     args = ap.parse_args(argv)
@@ -191,7 +190,8 @@ def main(argv=None) -> int:
     for ai, actor in enumerate(args.actors):
         gt = model.actor_vertices(actor)
         seed = 10 * ai + args.seed
-        front_back = [calibration_frame(model, gt, 0.0, cam, seed), calibration_frame(model, gt, math.pi, cam, seed + 1)]
+        front_back = [calibration_frame(model, gt, 0.0, cam, seed),
+                      calibration_frame(model, gt, math.pi, cam, seed + 1)]
         base = None
         if "two_view" in args.sections or "adam" in args.sections:
             base = run_fit(model, front_back, cam, ["front", "back"], config, gt)

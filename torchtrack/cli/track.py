@@ -55,7 +55,8 @@ def add_parser(sub) -> None:
     p.add_argument("--video", action="store_true", help="also write overlay.mp4 of every frame")
     p.add_argument("--start", type=int, default=0, help="first frame")
     p.add_argument("--stop", type=int, default=None, help="frame to stop before")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads while tracking (default 1: the "
+                                                          "tracker's tensors are small)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -130,10 +131,8 @@ def _write_tables(out: Path, frames, times, poses, joints, conf, lost) -> None:
 def run(args) -> int:
     from ..io_utils import atomic_write_text, save_npz_checked, write_ply, write_png
     from ..synth.bvh import write_bvh
-    from ..track.tracker import create_tracker
+    from ..track.tracker import TrackerConfig, create_tracker
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
     if args.mesh_every < 0:
         raise TorchtrackError("--mesh-every must be >= 0")
     seq, model, actor, db = _load_inputs(args)
@@ -143,7 +142,7 @@ def run(args) -> int:
         raise TorchtrackError(f"no frames in [{args.start}, {stop}) of a sequence of {len(seq)} frames")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    tracker = create_tracker(args.tracker, model, actor, db, seq.camera)
+    tracker = create_tracker(args.tracker, model, actor, db, seq.camera, TrackerConfig(threads=args.threads))
     body = tracker.actor
     strip_at = set(np.linspace(0, len(index) - 1, min(args.overlay_frames, len(index))).round().astype(int).tolist())
     strip, video = [], None

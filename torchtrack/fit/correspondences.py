@@ -29,8 +29,9 @@ from scipy.spatial import cKDTree
 from ..sensor.camera import PinholeCamera
 from ..sensor.render import render_depth
 
-__all__ = ["Pairs", "CloudIndex", "VisibleSurface", "vertex_face_table", "visible_surface", "visible_vertices", "closest_point_on_triangle",
-           "mesh_to_cloud", "cloud_to_mesh", "pixel_faces", "find_pairs", "concat_pairs", "plane_pairs"]
+__all__ = ["Pairs", "CloudIndex", "VisibleSurface", "vertex_face_table", "visible_surface", "visible_vertices",
+           "closest_point_on_triangle", "mesh_to_cloud", "cloud_to_mesh", "pixel_faces", "find_pairs",
+           "concat_pairs", "plane_pairs"]
 
 
 class Pairs(NamedTuple):
@@ -250,9 +251,9 @@ def _sample(n_total: int, n: int | None, generator: torch.Generator | None, devi
 
 
 def find_pairs(vertices: torch.Tensor, surface: VisibleSurface | torch.Tensor, faces: torch.Tensor,
-               face_table: torch.Tensor, cloud: CloudIndex, *, num_mesh: int | None = None, num_cloud: int | None = None,
-               max_distance: float = float("inf"), tau: float = 0.015, mesh_weight: float = 1.0,
-               cloud_weight: float = 1.0, trim: float | None = None,
+               face_table: torch.Tensor, cloud: CloudIndex, *, num_mesh: int | None = None,
+               num_cloud: int | None = None, max_distance: float = float("inf"), tau: float = 0.015,
+               mesh_weight: float = 1.0, cloud_weight: float = 1.0, trim: float | None = None,
                generator: torch.Generator | None = None) -> Pairs:
     """Both-way closest-point pairs of one frame (Eq. 5), optionally subsampled.
 

@@ -5,9 +5,11 @@ Pipeline of :func:`fit_shape`:
 1. **Clouds**: depth frames (H, W) metres are segmented
    (:func:`torchtrack.sensor.segment.segment_foreground`) and back-projected into the
    world frame; (N, 3) inputs are taken as already segmented world-frame clouds. A
-   camera without extrinsics (identity) is replaced by a *level* camera at the origin
-   looking along +Y (image down = world -Z), so the body model's "+Z up, facing -Y"
-   applies; camera-frame clouds are re-expressed in that frame.
+   camera without extrinsics (identity) gets a world frame from the floor plane the
+   segmentation found (+Z up along its normal, floor at z = 0), or, without a visible
+   floor, is taken to be *level* at the origin looking along +Y (image down = world -Z),
+   so that the body model's "+Z up, facing -Y" applies; camera-frame clouds are
+   re-expressed in that frame.
 2. **Initialisation**: zero shape; the calibration pose (front or back, or any yaw),
    with the yaw turned to face the camera, translated so that the centroid of the
    rendered mesh (same camera and image borders, so a body cut off by the image
@@ -41,7 +43,7 @@ from .correspondences import (CloudIndex, Pairs, cloud_to_mesh, concat_pairs, fi
 from .solver import BodyState, SolverSettings, lm_solve, posed
 
 __all__ = ["Level", "FitConfig", "FrameCloud", "FitResult", "fit_shape", "frame_cloud", "level_camera",
-           "front_yaw", "initial_pose", "DEFAULT_LEVELS"]
+           "floor_camera_pose", "front_yaw", "initial_pose", "foot_vertices", "DEFAULT_LEVELS"]
 
 log = logging.getLogger(__name__)
 
@@ -203,9 +205,11 @@ def frame_cloud(frame, camera: PinholeCamera | None, index: int = 0, segment_kwa
         seg = segment_foreground(t.to(torch.float32), camera, **kw)
         if not seg.person_found:
             raise TorchtrackError(f"frame {index}: {seg.reason}; is anybody in view?")
+        floor = [p for p in seg.planes if p.name == "floor"]
+        if floor and not camera.has_extrinsics:
+            world_cam = camera.with_extrinsics(floor_camera_pose(floor[0]))
         pts = world_cam.camera_to_world(seg.points.to(torch.float32))
         cloud = FrameCloud(pts, world_cam, seg.mask.nonzero())
-        floor = [p for p in seg.planes if p.name == "floor"]
         if floor:
             # the segmentation removed points within max(plane_tol, plane_tol_rel z^2) of the floor
             z = float(seg.points[:, 2].max()) if seg.points.numel() else 0.0
@@ -217,6 +221,28 @@ def frame_cloud(frame, camera: PinholeCamera | None, index: int = 0, segment_kwa
                               f"got shape {tuple(t.shape)}")
     _check_cloud(cloud.points, index, min_points)
     return cloud
+
+
+def floor_camera_pose(floor) -> torch.Tensor:
+    """T_cam_from_world (4, 4) of a camera that sees the floor plane ``floor`` (camera frame,
+    n . X = d): world +Z along the floor normal, the floor at z = 0, world +Y the optical
+    axis projected onto the floor, the camera above the world origin."""
+    n = torch.tensor(floor.normal, dtype=torch.float64)
+    d = float(floor.offset)
+    if d > 0:  # orient the normal towards the camera (the camera is above the floor)
+        n, d = -n, -d
+    fwd = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    y = fwd - (fwd @ n) * n
+    if float(y.norm()) < 1e-6:  # looking straight down: any heading will do
+        y = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64) - n[1] * n
+    y = y / y.norm()
+    x = torch.linalg.cross(y, n)
+    R_cw = torch.stack([x, y, n])  # rows: world axes in camera coordinates -> R_world_from_cam
+    centre = torch.tensor([0.0, 0.0, -d], dtype=torch.float64)  # camera height above the floor
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3] = R_cw.T
+    T[:3, 3] = -R_cw.T @ centre
+    return T
 
 
 def _plane_to_world(plane, camera: PinholeCamera) -> tuple[torch.Tensor, float]:
@@ -451,8 +477,9 @@ def fit_shape(frames: Sequence, camera: PinholeCamera | Sequence[PinholeCamera |
     world frame of their camera; camera: one :class:`PinholeCamera` for all frames or one
     per frame; views: per frame "front", "back", a yaw in radians relative to facing the
     camera, or None (guessed); model: the body model (loaded with ``num_components`` if
-    None); initial_shape (S,) starts from a known shape instead of the mean. Returns :class:`FitResult`; raises TorchtrackError on unusable input and, with
-    ``config.check``, on an implausible fit.
+    None); initial_shape (S,) starts from a known shape instead of the mean; progress
+    shows a tqdm bar over the ICP rounds. Returns :class:`FitResult`; raises
+    TorchtrackError on unusable input and, with ``config.check``, on an implausible fit.
     """
     t0 = time.perf_counter()
     frames = list(frames)
