@@ -15,7 +15,8 @@ Sections (each a row group in the table and a key in bench/shape.json):
                 chamfer loss (torch.cdist, subsampled points), error at our wall time and at
                 convergence
 
-Run: python scripts/bench_shape.py [--threads 2] [--actors M1 F1] [--sections two_view floor]
+Run: python scripts/bench_shape.py [--threads 1] [--actors M1 F1] [--sections two_view floor] [--quick]
+(about 10 minutes on the shared 2-core machine, most of it the 90 s Adam baseline per actor)
 """
 
 from __future__ import annotations
@@ -178,8 +179,11 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="noise seed offset")
     ap.add_argument("--adam-iterations", type=int, default=2000)
     ap.add_argument("--adam-seconds", type=float, default=90.0)
+    ap.add_argument("--quick", action="store_true", help="two actors, a 20 s baseline (a smoke run)")
     ap.add_argument("--out", default=None, help="JSON path (default bench/shape.json)")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.actors, args.adam_seconds = args.actors[:1] + args.actors[3:4], 20.0
     torch.set_num_threads(args.threads)
     load_before = os.getloadavg()
     model = BodyModel.load(num_components=13)

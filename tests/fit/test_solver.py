@@ -69,3 +69,21 @@ def test_shape_prior_and_frozen_components(model13):
     weak, _, _ = lm_solve(model13, st0, pairs, SolverSettings(robust="none", shape_prior=0.0), 15)
     strong, _, _ = lm_solve(model13, st0, pairs, SolverSettings(robust="none", shape_prior=1e-3), 15)
     assert float(strong.shape.norm()) < float(weak.shape.norm())  # Tikhonov shrinks towards the mean
+
+
+def test_fit_pose_tracks_a_moved_body(model13, near_camera):
+    """The tracker's entry point: pose-only ICP from a nearby start recovers a known pose."""
+    from torchtrack.fit import fit_pose
+    from torchtrack.sensor.render import render_depth
+
+    shape = torch.randn(1, 13, generator=torch.Generator().manual_seed(6))
+    rest = model13.rest_vertices(shape)
+    truth = calibration_poses()[:1].clone()
+    truth[0, sk.dof_index("shoulder_l_abduct")] += math.radians(15)
+    truth[0, :3] += torch.tensor([0.03, 0.02, 0.0])
+    depth = render_depth(model13.pose_rest(rest, truth).vertices, model13.faces, near_camera).depth[0]
+    points = near_camera.backproject_world(depth)[depth > 0]
+    pose, energy = fit_pose(model13, rest, calibration_poses()[:1], points, near_camera, rounds=4,
+                            generator=torch.Generator().manual_seed(0))
+    err = (model13.pose_rest(rest, pose).vertices - model13.pose_rest(rest, truth).vertices).norm(dim=-1)
+    assert float(err.mean()) < 2e-3 and energy < 1e-5

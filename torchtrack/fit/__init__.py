@@ -10,13 +10,13 @@ from .correspondences import (CloudIndex, Pairs, VisibleSurface, find_pairs, ver
                               visible_vertices)
 from .energy import (TAU, Residuals, RowLayout, frame_energy, jacobian_rows, normal_equations, residuals,
                      row_layout)
-from .shape_fit import DEFAULT_LEVELS, FitConfig, FitResult, FrameCloud, Level, fit_shape, frame_cloud
+from .shape_fit import DEFAULT_LEVELS, FitConfig, FitResult, FrameCloud, Level, fit_pose, fit_shape, frame_cloud
 from .solver import BodyState, LMTrace, SolverSettings, lm_solve, pose_gauss_newton, total_energy
 
 __all__ = [
     "CloudIndex", "Pairs", "VisibleSurface", "find_pairs", "vertex_face_table", "visible_surface",
     "visible_vertices",
     "TAU", "Residuals", "RowLayout", "frame_energy", "jacobian_rows", "normal_equations", "residuals", "row_layout",
-    "DEFAULT_LEVELS", "FitConfig", "FitResult", "FrameCloud", "Level", "fit_shape", "frame_cloud",
+    "DEFAULT_LEVELS", "FitConfig", "FitResult", "FrameCloud", "Level", "fit_pose", "fit_shape", "frame_cloud",
     "BodyState", "LMTrace", "SolverSettings", "lm_solve", "pose_gauss_newton", "total_energy",
 ]

@@ -40,10 +40,10 @@ from ..errors import TorchtrackError
 from ..sensor.camera import PinholeCamera, look_at
 from .correspondences import (CloudIndex, Pairs, cloud_to_mesh, concat_pairs, find_pairs, pixel_faces,
                               plane_pairs, vertex_face_table, visible_surface)
-from .solver import BodyState, SolverSettings, lm_solve, posed
+from .solver import BodyState, SolverSettings, lm_solve, pose_gauss_newton, posed
 
 __all__ = ["Level", "FitConfig", "FrameCloud", "FitResult", "fit_shape", "frame_cloud", "level_camera",
-           "floor_camera_pose", "front_yaw", "initial_pose", "foot_vertices", "DEFAULT_LEVELS"]
+           "floor_camera_pose", "front_yaw", "initial_pose", "foot_vertices", "fit_pose", "DEFAULT_LEVELS"]
 
 log = logging.getLogger(__name__)
 
@@ -91,8 +91,8 @@ class FitConfig:
     min_points: int = 300
     segment_kwargs: dict = field(default_factory=dict)
     guess_level: Level = Level(300, 600, 3, 4, 0.30)
-    shape_tol: float = 0.01
-    pose_tol: float = 1e-3
+    shape_tol: float = 0.03
+    pose_tol: float = 3e-3
     seed: int = 0
     check: bool = True
     max_residual_p97_mm: float = 40.0
@@ -298,9 +298,9 @@ def initial_pose(model: BodyModel, cloud: FrameCloud, yaw: float, shape: torch.T
     """
     from ..sensor.render import render_depth
 
-    pose = named_poses.calibration_pose("front", dtype=cloud.points.dtype)
+    pose = named_poses.calibration_pose("front", dtype=cloud.points.dtype, device=cloud.points.device)
     pose[0, sk.dof_index("root_yaw")] = yaw
-    shape = torch.zeros(1, config.num_components, dtype=pose.dtype) if shape is None else shape
+    shape = pose.new_zeros(1, config.num_components) if shape is None else shape
     target = cloud.points.mean(0)
     cam = cloud.camera
     if config.visibility_max_width is not None and cam.width > config.visibility_max_width:
@@ -432,7 +432,7 @@ def _guess_view(model, cloud: FrameCloud, config: FitConfig, table, gen, feet) -
     for view in ("front", "back"):
         name, yaw = _view_yaw(view, cloud.camera)
         pose = initial_pose(model, cloud, yaw, config=config)
-        state = BodyState(torch.zeros(1, config.num_components, dtype=pose.dtype), pose)
+        state = BodyState(pose.new_zeros(1, config.num_components), pose)
         e_log: list = []
         state, *_ = _icp(model, state, [cloud], [config.guess_level], config, table, gen, time.perf_counter(),
                          e_log, [], feet=feet)
@@ -500,13 +500,13 @@ def fit_shape(frames: Sequence, camera: PinholeCamera | Sequence[PinholeCamera |
                               f"{config.num_components} requested")
     clouds = [frame_cloud(f, c, k, config.segment_kwargs, config.min_points)
               for k, (f, c) in enumerate(zip(frames, cams))]
-    clouds = [replace(c, points=c.points.to(model.template.dtype)) for c in clouds]
+    clouds = [replace(c, points=c.points.to(model.template)) for c in clouds]  # model's device and dtype
     table = vertex_face_table(model.faces, model.num_vertices)
     gen = torch.Generator().manual_seed(config.seed)
     feet = foot_vertices(model)
     named = [(_guess_view(model, c, config, table, gen, feet) if v is None else _view_yaw(v, c.camera))
              for v, c in zip(views, clouds)]
-    shape0 = torch.zeros(1, config.num_components, dtype=model.template.dtype)
+    shape0 = model.template.new_zeros(1, config.num_components)
     if initial_shape is not None:
         shape0 = initial_shape.reshape(1, -1)[:, :config.num_components].to(shape0).clone()
     pose0 = torch.cat([initial_pose(model, c, yaw, shape0, config) for c, (_, yaw) in zip(clouds, named)])
@@ -533,3 +533,32 @@ def fit_shape(frames: Sequence, camera: PinholeCamera | Sequence[PinholeCamera |
         raise TorchtrackError(f"shape fit failed: {result.problem}; is a person in the calibration pose in view?")
     return result
 
+
+
+def fit_pose(model: BodyModel, rest_vertices: torch.Tensor, pose: torch.Tensor, cloud: CloudIndex | torch.Tensor,
+             camera: PinholeCamera, *, rounds: int = 2, iterations: int = 3, num_mesh: int | None = 500,
+             num_cloud: int | None = 1000, max_distance: float = 0.1, settings: SolverSettings | None = None,
+             ref_pose: torch.Tensor | None = None, face_table: torch.Tensor | None = None,
+             generator: torch.Generator | None = None) -> tuple[torch.Tensor, float]:
+    """Pose-only ICP with the shape fixed (the tracker's local optimisation, same d_tau energy).
+
+    rest_vertices (1, P, 3) the actor's rest mesh; pose (1, 31) the start (e.g. the previous
+    frame); cloud: a :class:`CloudIndex` (build it once per frame) or points (N, 3) in the
+    world frame of ``camera``. Each of ``rounds`` rounds re-evaluates visibility and draws
+    ``num_mesh`` / ``num_cloud`` pairs, then runs ``iterations`` LM iterations
+    (:func:`~.solver.pose_gauss_newton`). Returns (pose (1, 31), final energy).
+    """
+    index = cloud if isinstance(cloud, CloudIndex) else CloudIndex(cloud)
+    table = vertex_face_table(model.faces, model.num_vertices) if face_table is None else face_table
+    settings = SolverSettings() if settings is None else settings
+    energy = float("nan")
+    for _ in range(rounds):
+        out = model.pose_rest(rest_vertices, pose)
+        surf = visible_surface(out.vertices[0], out.normals[0], model.faces, camera)
+        if int(surf.visible.sum()) < 10:
+            raise TorchtrackError("the body is not in the camera's view")
+        pairs = find_pairs(out.vertices[0], surf, model.faces, table, index, num_mesh=num_mesh, num_cloud=num_cloud,
+                           max_distance=max_distance, tau=settings.tau, generator=generator)
+        pose, trace = pose_gauss_newton(model, rest_vertices, pose, [pairs], settings, iterations, ref_pose)
+        energy = float(trace.energy[-1])
+    return pose, energy
