@@ -83,7 +83,7 @@ def test_fit_pose_tracks_a_moved_body(model13, near_camera):
     truth[0, :3] += torch.tensor([0.03, 0.02, 0.0])
     depth = render_depth(model13.pose_rest(rest, truth).vertices, model13.faces, near_camera).depth[0]
     points = near_camera.backproject_world(depth)[depth > 0]
-    pose, energy = fit_pose(model13, rest, calibration_poses()[:1], points, near_camera, rounds=4,
-                            generator=torch.Generator().manual_seed(0))
+    pose, energy = fit_pose(model13, rest, calibration_poses()[:1], points, near_camera, rounds=8,
+                            num_mesh=1000, num_cloud=3000, generator=torch.Generator().manual_seed(0))
     err = (model13.pose_rest(rest, pose).vertices - model13.pose_rest(rest, truth).vertices).norm(dim=-1)
-    assert float(err.mean()) < 2e-3 and energy < 1e-5
+    assert float(err.mean()) < 1.5e-3 and float(err.max()) < 5e-3 and energy < 2e-6
