@@ -39,8 +39,8 @@ def main() -> None:
                      "ms": time_ms(lambda: model(s2, p2), repeats=3, warmup=1, device=dev)})
         rows.append({"case": "full Jacobian (vertices+joints, shape+pose)", "batch": 1,
                      "ms": time_ms(lambda: model.jacobian(s1, p1), device=dev)})
-        rows.append({"case": "forward + full Jacobian", "batch": 1,
-                     "ms": time_ms(lambda: (model(s1, p1), model.jacobian(s1, p1)), device=dev)})
+        rows.append({"case": "forward + full Jacobian (forward_with_jacobian)", "batch": 1,
+                     "ms": time_ms(lambda: model.forward_with_jacobian(s1, p1), device=dev)})
         s3, p3 = inputs(50_000)
         rows.append({"case": "joints-only FK", "batch": 50_000,
                      "ms": time_ms(lambda: model.joints(s3, p3), repeats=3, warmup=1, device=dev)})

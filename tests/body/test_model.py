@@ -7,6 +7,7 @@ import torch
 from torch.func import jacfwd
 
 from torchtrack.body import skeleton as sk
+from torchtrack.body import kinematics as kin
 
 
 def random_pose(B, gen, dtype=torch.float64, at_limits=False):
@@ -162,3 +163,28 @@ def test_actor_lookup(body_model):
     assert body_model.actor_vertices("F1").shape == (6449, 3)
     with pytest.raises(KeyError, match="unknown actor"):
         body_model.actor_vertices("X9")
+
+
+def test_forward_with_jacobian_equals_separate_calls(body_model):
+    gen = torch.Generator().manual_seed(7)
+    shape = torch.randn(2, 13, generator=gen)
+    pose = random_pose(2, gen, at_limits=False).float()
+    out, jac = body_model.forward_with_jacobian(shape, pose)
+    ref, ref_jac = body_model(shape, pose), body_model.jacobian(shape, pose)
+    for a, b in zip(out, ref):
+        assert torch.allclose(a, b, atol=1e-6)
+    for a, b in zip(jac, ref_jac):
+        assert torch.allclose(a, b, atol=1e-6)
+    # skinning per rotating joint equals skinning over all 51 joint transforms
+    k = body_model.joint_kinematics(shape, pose)
+    joints0 = body_model.shape_rest_joints(shape)
+    dense = kin.blend_skin(body_model.rest_vertices(shape), kin.skinning_transforms(k, joints0),
+                           body_model.dense_weights)
+    assert (dense - out.vertices).abs().max() < 1e-5
+
+
+def test_vertex_normals_gather_equals_scatter(body_model):
+    v = body_model(torch.zeros(1, 13), torch.zeros(1, 31), normals=False).vertices
+    scatter = kin.vertex_normals(v, body_model.faces)
+    gather = kin.vertex_normals(v, body_model.faces, body_model.vertex_faces)
+    assert (scatter - gather).abs().max() < 1e-5

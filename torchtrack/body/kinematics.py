@@ -68,10 +68,10 @@ def local_rotations(slot_rotations: torch.Tensor, joint_slots: torch.Tensor) -> 
     eye = torch.eye(3, dtype=slot_rotations.dtype, device=slot_rotations.device)
     padded = torch.cat([slot_rotations, eye.expand(B, 1, 3, 3)], 1)  # index n = identity
     idx = torch.where(joint_slots < 0, slot_rotations.shape[1], joint_slots)
-    R = padded[:, idx[:, 0]]
+    R = padded.index_select(1, idx[:, 0])
     for k in range(1, idx.shape[1]):
         if bool((joint_slots[:, k] >= 0).any()):
-            R = matmul3(R, padded[:, idx[:, k]])
+            R = matmul3(R, padded.index_select(1, idx[:, k]))
     return R
 
 
@@ -122,14 +122,14 @@ def skeleton_index(parents: tuple[int, ...], rotating: list[int]) -> SkeletonInd
 
 
 def global_rotations(local: torch.Tensor, index: SkeletonIndex) -> torch.Tensor:
-    """Global rotations (B, R, 3, 3) of the rotating joints from their local rotations (B, R, 3, 3)."""
-    root = index.levels[0][0]
-    Rs, done = [local[:, root]], [root]
+    """Global rotations (B, R, 3, 3) of the rotating joints from their local rotations (B, R, 3, 3).
+
+    Level by level: every joint of a level takes its parent's (already final) rotation.
+    """
+    R = local.clone()
     for members, par in index.levels[1:]:
-        where = (par[:, None] == torch.cat(done)[None]).nonzero()[:, 1]
-        Rs.append(matmul3(torch.cat(Rs, 1)[:, where], local[:, members]))
-        done.append(members)
-    return torch.cat(Rs, 1)[:, torch.argsort(torch.cat(done))]
+        R.index_copy_(1, members, matmul3(R.index_select(1, par), local.index_select(1, members)))
+    return R
 
 
 def place_joints(R_rot: torch.Tensor, rest: torch.Tensor, root_position: torch.Tensor,
@@ -139,19 +139,18 @@ def place_joints(R_rot: torch.Tensor, rest: torch.Tensor, root_position: torch.T
     g_j = g_a + R_a (o_j - o_a), a = nearest rotating strict ancestor; g_root = root_position (B, 3).
     Linear in (rest, root_position), so it also propagates their derivatives.
     """
-    o_rot = rest[:, index.rotating]
-    root = index.levels[0][0]
-    gs, done = [root_position[:, None]], [root]
+    o_rot = rest.index_select(1, index.rotating)
+    g_rot = torch.zeros_like(o_rot)
+    g_rot[:, index.levels[0][0]] = root_position[:, None]
     for members, par in index.levels[1:]:
-        where = (par[:, None] == torch.cat(done)[None]).nonzero()[:, 1]
-        Rp, gp = R_rot[:, par], torch.cat(gs, 1)[:, where]
-        gs.append(gp + matvec3(Rp, o_rot[:, members] - o_rot[:, par]))
-        done.append(members)
-    g_rot = torch.cat(gs, 1)[:, torch.argsort(torch.cat(done))]
+        o_par = o_rot.index_select(1, par)
+        g_rot.index_copy_(1, members, g_rot.index_select(1, par)
+                          + matvec3(R_rot.index_select(1, par), o_rot.index_select(1, members) - o_par))
     src = index.position_source
-    g = g_rot[:, src] + matvec3(R_rot[:, src], rest - o_rot[:, src])
-    root_joint = index.rotating[0]
-    return torch.cat([g[:, :root_joint], g_rot[:, :1], g[:, root_joint + 1:]], 1)
+    g = g_rot.index_select(1, src) + matvec3(R_rot.index_select(1, src), rest - o_rot.index_select(1, src))
+    root_joint = int(index.rotating[0])
+    g[:, root_joint] = g_rot[:, 0]
+    return g
 
 
 def forward_kinematics(local: torch.Tensor, rest_joints: torch.Tensor, translation: torch.Tensor,
@@ -164,7 +163,7 @@ def forward_kinematics(local: torch.Tensor, rest_joints: torch.Tensor, translati
     R_rot = global_rotations(local, index)
     root_position = rest_joints[:, index.rotating[0]] + translation
     g = place_joints(R_rot, rest_joints, root_position, index)
-    return Kinematics(R_rot[:, index.rotation_source], g)
+    return Kinematics(R_rot.index_select(1, index.rotation_source), g)
 
 
 def skinning_transforms(kin: Kinematics, rest_joints: torch.Tensor) -> torch.Tensor:
@@ -180,13 +179,35 @@ def blend_skin(rest_vertices: torch.Tensor, transforms: torch.Tensor, weights: t
     return matvec3(M[..., :3], rest_vertices) + M[..., 3]
 
 
-def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """Area-weighted unit vertex normals (B, P, 3) of vertices (B, P, 3), faces (F, 3)."""
+def vertex_face_table(faces: torch.Tensor, num_vertices: int) -> torch.Tensor:
+    """Incident faces per vertex (P, D) long, padded with F (an index past the last face)."""
+    F = faces.shape[0]
+    vert = faces.reshape(-1)
+    face = torch.arange(F, device=faces.device).repeat_interleave(3)
+    order = torch.argsort(vert, stable=True)
+    vert, face = vert[order], face[order]
+    counts = torch.bincount(vert, minlength=num_vertices)
+    start = torch.cumsum(counts, 0) - counts
+    slot = torch.arange(vert.shape[0], device=faces.device) - start[vert]
+    table = torch.full((num_vertices, int(counts.max())), F, dtype=torch.long, device=faces.device)
+    table[vert, slot] = face
+    return table
+
+
+def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor, vertex_faces: torch.Tensor | None = None) -> torch.Tensor:
+    """Area-weighted unit vertex normals (B, P, 3) of vertices (B, P, 3), faces (F, 3).
+
+    ``vertex_faces`` (P, D) from :func:`vertex_face_table` turns the scatter into a gather (faster).
+    """
     a, b, c = (vertices[:, faces[:, k]] for k in range(3))
     fn = torch.linalg.cross(b - a, c - a)
-    n = torch.zeros_like(vertices)
-    for k in range(3):
-        n = n.index_add(1, faces[:, k], fn)
+    if vertex_faces is None:
+        n = torch.zeros_like(vertices)
+        for k in range(3):
+            n = n.index_add(1, faces[:, k], fn)
+    else:
+        fn = torch.cat([fn, fn.new_zeros(fn.shape[0], 1, 3)], 1)
+        n = fn[:, vertex_faces].sum(2)
     return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
 

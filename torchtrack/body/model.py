@@ -63,6 +63,7 @@ class BodyModel(nn.Module):
         self.register_buffer("regressor_vertices", torch.as_tensor(data.regressor_vertices, dtype=torch.long))
         self.register_buffer("regressor_weights", f32(data.regressor_weights))
         self.register_buffer("actor_rest_vertices", f32(data.actor_vertices))
+        self.register_buffer("vertex_faces", kin.vertex_face_table(self.faces, P), persistent=False)
         self.register_buffer("joint_template", self._regress(self.template[None])[0])
         self.register_buffer("joint_dirs", self._regress(self.shape_dirs))
         self._init_skeleton()
@@ -109,6 +110,17 @@ class BodyModel(nn.Module):
         # slot_of_rotating[r, s] = 1 when slot s rotates rotating joint r
         self.register_buffer("slot_of_rotating", (self.slot_rotating[None] == torch.arange(len(rot_joints))[:, None]).float())
         self.register_buffer("strict_ancestor_rot", anc[:, rot_joints] & (torch.arange(J)[:, None] != rot_joints[None]))
+        # A fixed joint moves rigidly with its nearest rotating ancestor-or-self a, so its skinning
+        # transform equals a's: skinning needs weights per rotating joint only.
+        P = self.num_vertices
+        rot_source = index.rotation_source[self.skin_joints]  # (P, K) rotating position
+        R = len(rotating)
+        rot_w = torch.zeros(P, R).index_put_((torch.arange(P)[:, None].expand_as(rot_source), rot_source),
+                                             self.skin_weights, accumulate=True)
+        self.register_buffer("rotating_weights", rot_w)  # (P, R)
+        # rotating_subtree[a, r] = 1 when rotating joint r is an ancestor-or-self of rotating joint a
+        self.register_buffer("rotating_subtree", anc[rot_joints][:, rot_joints].float())
+        self.register_buffer("subtree_weight_sum", rot_w @ self.rotating_subtree)  # (P, R)
 
     # ----------------------------------------------------------------- sizes
     @property
@@ -163,15 +175,26 @@ class BodyModel(nn.Module):
         local = kin.local_rotations(E, self.rotating_slots)
         return kin.forward_kinematics(local, rest_joints, pose[:, :3], self.skeleton_index), E
 
+    def pose_joints(self, rest_joints: torch.Tensor, pose: torch.Tensor) -> kin.Kinematics:
+        """Forward kinematics of explicit rest joints (B, J, 3) with pose (B, 31): global joint
+        rotations (B, J, 3, 3) and positions (B, J, 3)."""
+        rest_joints, pose = _broadcast(rest_joints, pose)
+        return self._kinematics(rest_joints, pose)[0]
+
+    def _skin(self, rest_vertices: torch.Tensor, joints0: torch.Tensor, k: kin.Kinematics,
+              normals: bool) -> BodyOutput:
+        """Skin rest vertices (B, P, 3) with the kinematics of rest joints (B, J, 3)."""
+        rot = self.rotating  # a fixed joint's skinning transform equals its rotating source's
+        T = kin.skinning_transforms(kin.Kinematics(k.rotations[:, rot], k.positions[:, rot]), joints0[:, rot])
+        v = kin.blend_skin(rest_vertices, T, self._rotating_weights(rest_vertices.dtype)[0])
+        n = kin.vertex_normals(v, self.faces, self.vertex_faces) if normals else torch.zeros_like(v)
+        return BodyOutput(v, n, k.positions, k.rotations)
+
     def pose_rest(self, rest_vertices: torch.Tensor, pose: torch.Tensor, normals: bool = True) -> BodyOutput:
         """Pose explicit rest meshes (B, P, 3) with pose (B, 31)."""
         rest_vertices, pose = _broadcast(rest_vertices, pose)
         joints0 = self.rest_joints(rest_vertices)
-        k, _ = self._kinematics(joints0, pose)
-        T = kin.skinning_transforms(k, joints0)
-        v = kin.blend_skin(rest_vertices, T, self._dense_weights(pose.dtype))
-        n = kin.vertex_normals(v, self.faces) if normals else torch.zeros_like(v)
-        return BodyOutput(v, n, k.positions, k.rotations)
+        return self._skin(rest_vertices, joints0, self._kinematics(joints0, pose)[0], normals)
 
     def forward(self, shape: torch.Tensor, pose: torch.Tensor, normals: bool = True) -> BodyOutput:
         return self.pose_rest(self.rest_vertices(shape), pose, normals)
@@ -189,6 +212,12 @@ class BodyModel(nn.Module):
     # ----------------------------------------------------------------- Jacobians
     def jacobian(self, shape: torch.Tensor, pose: torch.Tensor, vertex_indices: torch.Tensor | None = None) -> BodyJacobian:
         """Analytic derivatives w.r.t. shape (B, S') and pose (B, 31) for vertices ``vertex_indices`` (V,)."""
+        return self.forward_with_jacobian(shape, pose, vertex_indices, posed=False)[1]
+
+    def forward_with_jacobian(self, shape: torch.Tensor, pose: torch.Tensor,
+                              vertex_indices: torch.Tensor | None = None, normals: bool = True,
+                              posed: bool = True) -> tuple[BodyOutput | None, BodyJacobian]:
+        """``forward`` and ``jacobian`` in one pass that shares the kinematics (what a fitter needs)."""
         shape, pose = _broadcast(shape, pose)
         rest = self.rest_vertices(shape)
         joints0 = self.rest_joints(rest)
@@ -196,7 +225,8 @@ class BodyModel(nn.Module):
         idx = torch.arange(self.num_vertices, device=pose.device) if vertex_indices is None else vertex_indices
         jv_pose, jj_pose = self._pose_terms(rest[:, idx], joints0, k, E, idx)
         jv_shape, jj_shape = self._shape_terms(k, idx, shape.shape[-1], pose.dtype)
-        return BodyJacobian(jv_shape, jv_pose, jj_shape, jj_pose)
+        out = self._skin(rest, joints0, k, normals) if posed else None
+        return out, BodyJacobian(jv_shape, jv_pose, jj_shape, jj_pose)
 
     def pose_jacobian_rest(self, rest_vertices: torch.Tensor, pose: torch.Tensor,
                            vertex_indices: torch.Tensor | None = None) -> BodyJacobian:
@@ -232,6 +262,16 @@ class BodyModel(nn.Module):
         return torch.zeros(P, self.dense_weights.shape[1], dtype=dtype, device=self.skin_joints.device).index_put_(
             (rows, self.skin_joints), self.skin_weights.to(dtype), accumulate=True)
 
+    def _rotating_weights(self, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        """Skin weights per rotating joint (P, R) and their subtree sums (P, R), summed in dtype."""
+        if dtype == torch.float32:
+            return self.rotating_weights, self.subtree_weight_sum
+        src = self.rotation_source[self.skin_joints]
+        rows = torch.arange(self.num_vertices, device=src.device)[:, None].expand_as(src)
+        w = torch.zeros(self.num_vertices, self.rotating.shape[0], dtype=dtype, device=src.device).index_put_(
+            (rows, src), self.skin_weights.to(dtype), accumulate=True)
+        return w, w @ self.rotating_subtree.to(dtype)
+
     def _unit_axes(self, dtype) -> torch.Tensor:
         """Slot axes (n, 3), re-normalised in the working dtype (Rodrigues needs exact unit axes)."""
         a = self.slot_axes.to(dtype)
@@ -243,30 +283,35 @@ class BodyModel(nn.Module):
         A slot s rotating joint r about world axis w_s moves a point x skinned to r's
         subtree by w_s x (x - g_r). Summed over influences and slots and pushed through
         the coupling C: dv/dq_d = sum_r M_rd (m_r - W_r g_r), with M_rd = sum_{s of r} C_sd [w_s]x,
-        m_r = sum of subtree-weighted skinned influences, W_r their weight.
+        m_r the weighted sum of the vertex moved by each rotating joint of r's subtree,
+        W_r the sum of those weights.
         """
         dt = E.dtype
+        B, V = rest_v.shape[:2]
+        R = self.rotating.shape[0]
         omega = self._slot_axes_world(k, E)  # (B, n, 3)
-        skew = _skew(omega)  # (B, n, 3, 3)
-        C = self.coupling.to(dt)
-        Msel = self.slot_of_rotating.to(dt)  # (R, n)
-        M = torch.einsum("rs,sd,bsij->brdij", Msel, C, skew)  # (B, R, 31, 3, 3)
-        T = kin.skinning_transforms(k, joints0)  # (B, J, 3, 4)
-        Tv = T[:, self.skin_joints[idx]]  # (B, V, K, 3, 4)
-        v_inf = kin.matvec3(Tv[..., :3], rest_v[:, :, None]) + Tv[..., 3]  # (B, V, K, 3)
-        sub = self.subtree_weights if idx.shape[0] == self.num_vertices else self.subtree_weights[idx]
-        sub = sub.to(dt)  # (V, K, R)
-        pivot = k.positions[:, self.rotating]  # (B, R, 3)
-        r = torch.einsum("vkr,bvkc->bvrc", sub, v_inf) - sub.sum(1)[None, ..., None] * pivot[:, None]
-        B, V, R = r.shape[:3]
-        jv = (r.reshape(B, V, R * 3) @ M.permute(0, 1, 4, 2, 3).reshape(B, R * 3, 31 * 3))
-        jv = jv.reshape(B, V, 31, 3).transpose(2, 3)
-        rj = (k.positions[:, :, None] - pivot[:, None]) * self.strict_ancestor_rot[None, ..., None]
-        jj = torch.einsum("bjrc,brdic->bjid", rj, M)
+        # M[b, c, r, i, d] = sum over the slots s of r: C_sd [w_s]x[i, c]
+        M = torch.einsum("rs,sd,bsic->bcrid", self.slot_of_rotating.to(dt), self.coupling.to(dt), _skew(omega))
+        R_rot, pivot = k.rotations[:, self.rotating], k.positions[:, self.rotating]  # (B, R, 3, 3), (B, R, 3)
+        t_rot = pivot - kin.matvec3(R_rot, joints0[:, self.rotating])
+        # With x the rest vertex, m_r = sum_a anc[a, r] w_a (R_a x + t_a), so the whole term is one
+        # product of per-vertex features [w_a x_k, w_a, W_r] (V, 5R) with a pose-only matrix (5R, 3*31).
+        Msub = torch.einsum("ar,bcrid->bcaid", self.rotating_subtree.to(dt), M)
+        N = torch.einsum("back,bcaid->bakid", R_rot, Msub)  # (B, R, 3, 3, 31)
+        u = torch.einsum("bac,bcaid->baid", t_rot, Msub)  # (B, R, 3, 31)
+        Mg = torch.einsum("brc,bcrid->brid", pivot, M)  # (B, R, 3, 31)
+        G = torch.cat([N.reshape(B, 3 * R, -1), u.reshape(B, R, -1), -Mg.reshape(B, R, -1)], 1)
+        full = idx.shape[0] == self.num_vertices
+        w, wsub = self._rotating_weights(dt)
+        w, wsub = (w, wsub) if full else (w[idx], wsub[idx])  # (V, R) each
+        feats = torch.cat([(w[:, :, None] * rest_v[:, :, None]).reshape(B, V, 3 * R),
+                           w.expand(B, V, R), wsub.expand(B, V, R)], -1)  # (B, V, 5R)
+        jv = (feats @ G).reshape(B, V, 3, sk.NUM_DOF)
         eye = torch.eye(3, dtype=dt, device=E.device)
-        wsum = self.skin_weights[idx].to(dt).sum(-1)  # 1 up to the data's rounding
-        jv = torch.cat([wsum[None, :, None, None] * eye.expand(B, V, 3, 3), jv[..., 3:]], -1)
-        jj = torch.cat([eye.expand(B, jj.shape[1], 3, 3), jj[..., 3:]], -1)
+        jv[..., :3] = w.sum(-1)[None, :, None, None] * eye  # sum of weights: 1 up to the data's rounding
+        rj = (k.positions[:, :, None] - pivot[:, None]) * self.strict_ancestor_rot[None, ..., None]
+        jj = torch.einsum("bjrc,bcrid->bjid", rj, M)
+        jj[..., :3] = eye
         return jv, jj
 
     def _shape_terms(self, k: kin.Kinematics, idx: torch.Tensor, S: int, dtype):
@@ -274,21 +319,27 @@ class BodyModel(nn.Module):
 
         Rest vertices move by D_s, rest joints by dO_s (regressed); the joint positions'
         derivative dg follows the same placement recursion as the positions, and a
-        vertex moves by sum_k w_k (R_k (D_s - dO_k) + dg_k).
+        vertex moves by sum_a w_a (R_a D_s + dt_a) over the rotating joints a, with
+        t_a = g_a - R_a o_a the translation of a's skinning transform.
         """
         D = self.shape_dirs[:S].to(dtype)  # (S, P, 3)
-        dO = self._regress(D)  # (S, J, 3)
+        dO = self.joint_dirs[:S] if dtype == torch.float32 else self._regress(D)  # (S, J, 3)
         B, J = k.rotations.shape[:2]
         R_rot = k.rotations[:, self.rotating]  # global rotations of the rotating joints
         R_rep = R_rot.repeat_interleave(S, 0) if B > 1 else R_rot.expand(S, -1, -1, -1)
         dO_b = dO.repeat(B, 1, 1)  # (B*S, J, 3), batch-major
         dg = kin.place_joints(R_rep, dO_b, dO_b[:, int(self.rotating[0])], self.skeleton_index)
         dg = dg.reshape(B, S, J, 3).permute(0, 2, 3, 1)  # (B, J, 3, S)
-        c = dg - k.rotations @ dO.permute(1, 2, 0)  # (B, J, 3, S)
-        W = self._dense_weights(dtype)
-        W = W if idx.shape[0] == self.num_vertices else W[idx]  # (V, J)
-        Rbar = (W @ k.rotations.reshape(B, J, 9)).reshape(B, -1, 3, 3)
-        jv = Rbar @ D[:, idx].permute(1, 2, 0) + (W @ c.reshape(B, J, 3 * S)).reshape(B, -1, 3, S)
+        dO_rot = dO[:, self.rotating].permute(1, 2, 0)  # (R, 3, S)
+        dt_rot = dg[:, self.rotating] - R_rot @ dO_rot  # (B, R, 3, S)
+        full = idx.shape[0] == self.num_vertices
+        w = self._rotating_weights(dtype)[0]
+        w = w if full else w[idx]  # (V, R)
+        Rbar = (w @ R_rot.reshape(B, -1, 9)).reshape(B, -1, 3, 3)  # (B, V, 3, 3)
+        Dv = (D if full else D[:, idx]).permute(1, 2, 0)  # (V, 3, S)
+        jv = (w @ dt_rot.reshape(B, -1, 3 * S)).reshape(B, -1, 3, S)
+        for c in range(3):
+            jv = jv + Rbar[..., c, None] * Dv[None, :, None, c]
         return jv, dg
 
 

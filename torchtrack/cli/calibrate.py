@@ -47,7 +47,9 @@ def add_parser(subparsers) -> None:
         p.add_argument(f"--{key}", type=float, default=None, help=f"intrinsic {key} in pixels")
     p.add_argument("--depth-scale", type=float, default=0.001, help="metres per raw unit (default 0.001)")
     p.add_argument("--components", type=int, default=13, help="shape components to fit (default 13)")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch CPU threads (default 1: the fit is many small operations; on a shared "
+                        "2-core machine two threads made it 20x slower)")
     p.add_argument("--model", type=Path, default=None, help="body model file (default: the packaged one)")
     p.set_defaults(func=run)
 

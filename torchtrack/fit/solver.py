@@ -22,7 +22,8 @@ acceptance and grows on rejection. Convergence is checked every ``check_every``
 iterations only (one host sync each).
 
 Normals are held constant within an iteration (their derivative is neglected), as are
-the point/plane mode and the IRLS weights; all three are re-evaluated per iteration.
+the IRLS weights; both are re-evaluated at every iteration. The point/plane mode of a
+pair is decided when the pair is made and kept for the ICP round.
 """
 
 from __future__ import annotations

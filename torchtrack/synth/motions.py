@@ -214,7 +214,7 @@ def posed_joints(model, rest_vertices: torch.Tensor, poses: torch.Tensor, chunk:
     joints, rots = [], []
     for i in range(0, poses.shape[0], chunk):
         q = poses[i:i + chunk].to(model.template)
-        k = model._kinematics(rest_joints.expand(q.shape[0], -1, -1), q)[0]
+        k = model.pose_joints(rest_joints, q)
         joints.append(k.positions)
         rots.append(k.rotations)
     return torch.cat(joints), torch.cat(rots)

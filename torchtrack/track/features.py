@@ -94,12 +94,11 @@ def feature_vertex_ids(model) -> torch.Tensor:
 def actor_kinematics(model, rest_joints: torch.Tensor, poses: torch.Tensor) -> Kinematics:
     """Global joint rotations (B, J, 3, 3) and positions (B, J, 3) for rest joints (B|1, J, 3).
 
-    The body model exposes forward kinematics from shape coefficients only; an explicit
-    rest mesh (a benchmark actor has no coefficients) goes through its internal
-    ``_kinematics``, the same path as ``BodyModel.pose_rest``.
+    An explicit rest mesh (a benchmark actor has no coefficients) goes through
+    :meth:`BodyModel.pose_joints`, the same path as ``BodyModel.pose_rest``.
     """
     rest_joints = rest_joints.expand(poses.shape[0], *rest_joints.shape[1:])
-    return model._kinematics(rest_joints, poses)[0]
+    return model.pose_joints(rest_joints, poses)
 
 
 def posed_effectors(model, rest_vertices: torch.Tensor, poses: torch.Tensor,

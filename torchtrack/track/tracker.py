@@ -510,7 +510,7 @@ class BatchTracker:
         smooth = torch.stack(smooth)
         tpl = lo.stack_templates([s.template for s in self.streams], run)
         if cfg.smoothing.enabled or len(row) < len(run):
-            k = self.model._kinematics(tpl.rest_joints, smooth)[0]
+            k = self.model.pose_joints(tpl.rest_joints, smooth)
             joints, T = k.positions, kin.skinning_transforms(k, tpl.rest_joints.expand_as(k.positions))
         else:
             joints, T = posed.joints, posed.transforms
