@@ -98,6 +98,7 @@ TRACKERS: dict[str, str] = {
     "oracle": "torchtrack.evaluate.reference_trackers:oracle_builder",
     "trivial": "torchtrack.evaluate.reference_trackers:trivial_builder",
     "ours": "torchtrack.track.baseline:personalised_builder",
+    "ours-fit": "torchtrack.track.baseline:fitted_builder",
     "baak": "torchtrack.track.baseline:baseline_builder",
     "local-only": "torchtrack.track.baseline:local_only_builder",
     "db-only": "torchtrack.track.baseline:db_only_builder",

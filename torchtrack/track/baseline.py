@@ -188,6 +188,54 @@ def tracker_builder(kind: str, quick: bool = False, device: str = "cpu", config:
     return make
 
 
+_FITTED: dict = {}
+
+
+def fitted_actor(clip) -> Actor:
+    """The clip actor's body as :func:`~torchtrack.fit.fit_shape` estimates it from the clip's
+    calibration pair (front and back, noisy), cached per actor: the end-to-end personalised setting."""
+    from ..fit import fit_shape
+
+    key = (clip.actor_name, clip.config.seed, clip.config.preset, clip.model.model_checksum)
+    if key not in _FITTED:
+        depth = clip.calibration_depth()
+        fit = fit_shape(list(depth), clip.camera, views=["front", "back"], model=clip.model)
+        _FITTED[key] = fit.actor(clip.model, f"{clip.actor_name}-fit")
+        log.info("fitted %s: %.1f s", clip.actor_name, fit.fit_time_s)
+    return _FITTED[key]
+
+
+class OwnBodyTracker:
+    """Benchmark adapter for a tracker that keeps its own body: ``reset`` passes the camera
+    on and ignores the ground-truth actor; ``actor`` is the body the benchmark poses."""
+
+    def __init__(self, tracker, actor: Actor):
+        self._tracker, self.actor = tracker, actor
+
+    def reset(self, actor: Actor | None = None, camera=None) -> None:
+        self._tracker.reset(camera=camera)
+
+    def step(self, depth):
+        return self._tracker.step(depth)
+
+
+def fitted_builder(quick: bool = False, device: str = "cpu", config: TrackerConfig | None = None,
+                   db_size: int | None = None):
+    """Registry builder: the personalised tracker with the shape estimated from the clip's
+    calibration pair (:func:`fitted_actor`) and a database rebuilt for that body; it never
+    sees the ground-truth body."""
+    from .tracker import create_tracker
+
+    size = db_size or (QUICK_DB_SIZE if quick else BENCHMARK_DB_SIZE)
+
+    def make(clip):
+        body = fitted_actor(clip)
+        db = clip_database(clip, body, size, clip.config.seed, device)
+        return OwnBodyTracker(create_tracker("personalised", clip.model, body, db, clip.camera, config), body)
+
+    return make
+
+
 def personalised_builder(quick: bool = False, device: str = "cpu"):
     """Registry builder (keywords quick, device): the personalised tracker."""
     return tracker_builder("personalised", quick, device)
