@@ -14,7 +14,9 @@
    mean-body database (poses shown on the mean body, as the Baak-style baseline
    outputs them, and re-grounded onto the actor's skeleton to isolate the lookup).
    Labels: geodesic heuristic + side swaps (what the tracker can do without a
-   previous frame) and an oracle assignment to the true feature points.
+   previous frame) and an oracle assignment to the true feature points; "+rerank" is
+   the same heuristic labels looked up with ``query_cloud`` (effector and descriptor
+   candidates re-ranked against the frame's point cloud).
 
 Writes bench/db.json.
 """
@@ -40,6 +42,7 @@ from torchtrack.sensor.camera import BENCHMARK_EYE, BENCHMARK_TARGET, camera_pre
 from torchtrack.sensor.noise import KinectV1Noise  # noqa: E402
 from torchtrack.sensor.render import render_depth  # noqa: E402
 from torchtrack.synth.motions import motion_library  # noqa: E402
+from torchtrack.track import depth_descriptor as dd  # noqa: E402
 from torchtrack.track import features as ft  # noqa: E402
 from torchtrack.track import index as tindex  # noqa: E402
 from torchtrack.track.database import PoseDatabase, PoseSet, ground_height  # noqa: E402
@@ -63,6 +66,8 @@ def build_timing(model, actors, size, seed, library_seconds):
         per_actor[a.name] = time.perf_counter() - t0
     return dbs, {"full_rebuild_s": full_s, "pose_set_s": db0.config["pose_set_s"],
                  "features_s": db0.config["features_s"], "features_only_s": per_actor,
+                 "descriptors_s": db0.config.get("descriptors_s"),
+                 "descriptor_index_s": db0.config.get("descriptor_index_s"),
                  "sources": {"motion": int((db0.source == 0).sum()), "mirrored": int((db0.source == 1).sum()),
                              "sampled": int((db0.source == 2).sum())}}
 
@@ -74,6 +79,11 @@ def lookup_latency(db, repeats=200):
     q1 = db.features[123:124].clone() + 0.01
     pts = torch.randn(1, 5, 3, generator=torch.Generator().manual_seed(2)) * 0.3 + torch.tensor([0.0, 0.0, 1.0])
     perms = ft.side_swap_permutations()
+    # a body-sized cloud for the rerank path: a 0.5 x 1.7 m sheet of 9,000 points 2.6 m ahead
+    g = torch.Generator().manual_seed(3)
+    cloud = torch.rand(9000, 3, generator=g) * torch.tensor([0.5, 0.05, 1.7]) + torch.tensor([-0.25, 0.0, 0.1])
+    desc = dd.cloud_descriptors([cloud], ft.features_from_points(pts).origin, 0.0)
+    cloud_ms = bench_report.time_ms(lambda: dd.cloud_descriptor(cloud, pts[0].mean(0), 0.0), repeats=repeats)
     flat = tindex.FeatureIndex.build(db.features, "flat")
     t0 = time.perf_counter()
     hnsw = tindex.FeatureIndex.build(db.features, "hnsw")
@@ -87,10 +97,14 @@ def lookup_latency(db, repeats=200):
                "flat_4variants_ms": bench_report.time_ms(lambda k=k: db_flat.query_points(pts, 0.0, k, perms),
                                                          repeats=repeats // 2),
                "hnsw_4variants_ms": bench_report.time_ms(lambda k=k: db_hnsw.query_points(pts, 0.0, k, perms),
-                                                         repeats=repeats // 2)}
+                                                         repeats=repeats // 2),
+               "hnsw_rerank_ms": bench_report.time_ms(lambda k=k: db.query_cloud(pts, [cloud], 0.0, k, perms,
+                                                                                 cloud_desc=desc),
+                                                      repeats=repeats // 2)}
         exact, approx = flat.search(test_q, k).indices, hnsw.search(test_q, k).indices
         row["hnsw_recall"] = float(np.mean([len(set(a.tolist()) & set(b.tolist())) / k
                                             for a, b in zip(exact, approx)]))
+        row["cloud_descriptor_ms"] = cloud_ms
         rows.append(row)
     return rows, hnsw_build_s
 
@@ -108,6 +122,12 @@ def render_frames(model, actor, poses, camera, noise, seed, chunk=16):
         depth.append(noise.apply(d, camera, generator=g))
         truth.append(out.vertices[:, ids])
     return torch.cat(depth), torch.cat(truth)
+
+
+def frame_clouds(depth, camera):
+    """World point clouds (list of (N_t, 3)) of the valid pixels of depth frames (T, H, W)."""
+    pts = camera.backproject_world(depth)
+    return [pts[t][depth[t] > 0] for t in range(depth.shape[0])]
 
 
 def extrema_points(depth, camera, truth, yaw):
@@ -178,6 +198,7 @@ class Queries(NamedTuple):
     gt: torch.Tensor
     yaw: float
     diag: dict
+    clouds: list
 
 
 def prepare_queries(model, actor, frames, seed) -> Queries:
@@ -201,29 +222,37 @@ def prepare_queries(model, actor, frames, seed) -> Queries:
             "geodesic_median_ms": geo_ms,
             "extrema_to_feature_points_median_mm": (err_o.median(0).values * 1e3).tolist(),
             "heuristic_labels_agree_with_oracle": float((err_h - err_o).abs().max(1).values.lt(1e-6).float().mean())}
-    return Queries(heur, oracle, truth, ok, gt, yaw, diag)
+    return Queries(heur, oracle, truth, ok, gt, yaw, diag, frame_clouds(depth, cam))
 
 
-LABEL_MODES = ("heuristic+swaps", "heuristic", "oracle", "true_points")
+LABEL_MODES = ("heuristic+swaps+rerank", "heuristic+swaps", "heuristic", "oracle", "true_points")
+
+
+def _lookup(db, pts, qs, perm, rerank, k):
+    if not rerank:
+        return db.query_points(pts, qs.yaw, k, perm)
+    clouds = [c for c, ok in zip(qs.clouds, qs.ok.tolist()) if ok]
+    return db.query_cloud(pts, clouds, qs.yaw, k, perm)
 
 
 def evaluate(model, actor, db_own, db_mean, qs: Queries, modes=LABEL_MODES) -> dict:
     """Best-of-k joint error curves (mm) per label mode, for the actor's database and the mean one."""
     mean_actor = Actor.mean(model)
     perms = ft.side_swap_permutations()
-    sources = {"heuristic+swaps": (qs.heur, perms), "heuristic": (qs.heur, None), "oracle": (qs.oracle, None),
-               "true_points": (qs.truth, None)}
+    sources = {"heuristic+swaps+rerank": (qs.heur, perms), "heuristic+swaps": (qs.heur, perms),
+               "heuristic": (qs.heur, None), "oracle": (qs.oracle, None), "true_points": (qs.truth, None)}
     gt = qs.gt[qs.ok][:, None]
     res = {}
     for mode in modes:
         pts, perm = sources[mode]
         pts = pts[qs.ok].contiguous()
-        look = db_own.query_points(pts, qs.yaw, max(KS), perm)
+        rerank = mode.endswith("+rerank")
+        look = _lookup(db_own, pts, qs, perm, rerank, max(KS))
         err = (eval_joints(model, actor.rest_vertices, look.poses) - gt).norm(dim=-1).mean(-1)
         res[f"{mode}/personalised"] = best_of_k(err)
         if db_mean is None:
             continue
-        look = db_mean.query_points(pts, qs.yaw, max(KS), perm)
+        look = _lookup(db_mean, pts, qs, perm, rerank, max(KS))
         err = (eval_joints(model, mean_actor.rest_vertices, look.poses) - gt).norm(dim=-1).mean(-1)
         res[f"{mode}/mean_db_mean_body"] = best_of_k(err)
         q_act = regrounded_on(model, db_mean, actor, look.indices, look.poses)
@@ -261,8 +290,9 @@ def main(argv=None) -> int:
           f"(pose set {build['pose_set_s']:.1f} s, features {build['features_s']:.1f} s); sources {build['sources']}")
     print("features only:", {k: round(v, 2) for k, v in build["features_only_s"].items()})
     lat, hnsw_build_s = lookup_latency(dbs[actors[0].name])
+    print(f"descriptors: {build['descriptors_s']} s, their PCA + index: {build['descriptor_index_s']} s")
     bench_report.print_table(lat, ["k", "flat_query_ms", "hnsw_query_ms", "hnsw_recall", "flat_4variants_ms",
-                                   "hnsw_4variants_ms"])
+                                   "hnsw_4variants_ms", "hnsw_rerank_ms", "cloud_descriptor_ms"])
     print(f"hnsw build: {hnsw_build_s:.2f} s")
     geo = geodesic_timing(model, actors[0])
     bench_report.print_table(geo, ["max_pixels", "nodes", "stride", "geodesic_ms"])

@@ -239,26 +239,42 @@ def accuracy(model, actors, dbs, mean_db, seconds: float, threads: int, difficul
     return rows
 
 
-def cmu(model, actor, db, mean_db, threads: int, seconds: float) -> dict:
+def cmu(model, actor, db, mean_db, threads: int, seconds: float, surface_every: int = 10) -> dict:
+    """Track the CMU files: joint error (plain, 20 joints, every frame) and surface error (97 %
+    quantile of the foreground points' distances to the tracked mesh, every ``surface_every``-th
+    frame). The window's mean horizontal root position is moved to the benchmark spot so that
+    the subject stays in the camera's view (the raw trajectories walk up to 0.8 m sideways and
+    0.5 m towards the camera and leave the 320x240 image)."""
     folder = SHARED / "cmu-mocap"
     if not folder.is_dir():
         return {"skipped": f"{folder} not found"}
+    from torchtrack.evaluate.surface_error import surface_error_frame
     from torchtrack.synth.retarget import import_bvh
 
     cam = camera("kinect_v1_320")
     out = {}
     for path in sorted(folder.glob("*.bvh")):
         imp = import_bvh(path, model, actor.rest_vertices)
-        q = imp.motion.poses[: int(seconds * 30)]
+        q = imp.motion.poses[: int(seconds * 30)].clone()
+        q[:, :2] -= q[:, :2].mean(0)
         with torch.no_grad():
             joints = model.pose_rest(actor.rest_vertices[None].expand(q.shape[0], -1, -1), q, normals=False).joints
-        depth = render_clip(model, actor, q, cam, noise=KinectV1Noise(), planes=default_room()).depth
+        clip_render = render_clip(model, actor, q, cam, noise=KinectV1Noise(), planes=default_room())
+        depth = clip_render.depth
         row = {"frames": int(q.shape[0]), "import_joint_error_mm": float(imp.joint_error_m.mean()) * 1000}
         for kind, d in (("personalised", db), ("baseline", mean_db)):
             tr = create_tracker(kind, model, actor, d, cam, TrackerConfig(threads=threads))
             res = [tr.step(depth[t]) for t in range(depth.shape[0])]
             row[f"{kind}_mm"] = float(np.mean([error_mm(r, joints[t]) for t, r in enumerate(res)]))
             row[f"{kind}_lost_frames"] = int(sum(r.lost for r in res))
+            p97 = []
+            for t in range(0, depth.shape[0], surface_every):
+                pts = cam.backproject_world(depth[t])[clip_render.body_mask[t] & (depth[t] > 0)]
+                verts = res[t].vertices
+                if verts is None:
+                    verts = model.pose_rest(tr.actor.rest_vertices[None], res[t].pose[None], normals=False).vertices[0]
+                p97.append(float(surface_error_frame(pts, verts, model.faces).quantile) * 1000)
+            row[f"{kind}_surface_p97_mm"] = float(np.nanmean(p97))
         out[path.stem] = row
     return out
 

@@ -68,22 +68,55 @@ def test_faiss_lookup_equals_brute_force(small_db, gen):
     torch.testing.assert_close(got.poses, small_db.poses[ref.indices])
 
 
-def test_rendered_noise_free_frames_retrieve_their_pose(body_model, small_db, m1, camera, gen):
-    rows = torch.randperm(small_db.size, generator=gen)[:24]
-    out = body_model.pose_rest(m1.rest_vertices[None], small_db.poses[rows], normals=False)
-    depth = render_depth(out.vertices, body_model.faces, camera, visibility=False).depth
+def _render_queries(model, db, actor, camera, rows):
+    out = model.pose_rest(actor.rest_vertices[None], db.poses[rows], normals=False)
+    depth = render_depth(out.vertices, model.faces, camera, visibility=False).depth
     pts = camera.backproject_world(depth)
     yaw = ft.camera_yaw(camera)
-    labelled = torch.stack([label_extrema(geodesic_extrema(depth[i] > 0, pts[i]), yaw).points for i in range(24)])
-    look = small_db.query_points(labelled, yaw, 16, ft.side_swap_permutations())
-    in_top16 = (look.indices == rows[:, None]).any(1).float().mean()
+    labelled = torch.stack([label_extrema(geodesic_extrema(depth[i] > 0, pts[i]), yaw).points
+                            for i in range(len(rows))])
+    return labelled, [pts[i][depth[i] > 0] for i in range(len(rows))], yaw
+
+
+def test_rendered_noise_free_frames_retrieve_their_pose(body_model, small_db, m1, camera, gen):
+    rows = torch.randperm(small_db.size, generator=gen)[:48]
+    labelled, clouds, yaw = _render_queries(body_model, small_db, m1, camera, rows)
+    perms = ft.side_swap_permutations()
+    before = small_db.query_points(labelled, yaw, 16, perms)
+    look = small_db.query_cloud(labelled, clouds, yaw, 16, perms)
+    hit = look.indices[:, 0] == rows
+    first = float(hit.float().mean())
+    # measured on these 48 frames: effector features alone 33 % first (65 % in the top 16);
+    # with the depth-descriptor re-ranking 89.6 % first (43 / 48), 100 % in the top 16; the
+    # five misses are near-twin (mirrored) poses, 4-17 mm pelvis-aligned joint error
+    assert first >= 0.85
+    assert float((look.indices == rows[:, None]).any(1).float().mean()) >= 0.95
+    assert first > float((before.indices[:, 0] == rows).float().mean()) + 0.3
+    assert bool((look.distances[:, 1:] >= look.distances[:, :-1]).all())
     j_hit, j_true = _eval_joints(body_model, m1, look.poses[:, 0]), _eval_joints(body_model, m1, small_db.poses[rows])
     aligned = ((j_hit - j_hit[:, :1]) - (j_true - j_true[:, :1])).norm(dim=-1).mean(1)
-    # measured: 77 % in the top 16, median pelvis-aligned joint error of the first hit 7 mm
-    assert in_top16 >= 0.6
-    assert float(aligned.median()) < 0.025
+    assert float(aligned.median()) < 0.001
+    assert float(aligned.max()) < 0.03
     placed = (j_hit - j_true).norm(dim=-1).mean(1)   # placement by the extrema centroid adds a few cm
     assert float(placed.median()) < 0.08
+
+
+def test_database_and_cloud_descriptors_agree(body_model, small_db, m1, camera, gen):
+    from torchtrack.track import depth_descriptor as dd
+
+    rows = torch.randperm(small_db.size, generator=gen)[:8]
+    _, clouds, yaw = _render_queries(body_model, small_db, m1, camera, rows)
+    # the database's descriptors were computed in each pose's own frame (origin, yaw 0); the
+    # benchmark camera looks along +Y, so its heading is that frame's
+    assert abs(yaw) < 1e-6
+    cloud = dd.cloud_descriptors(clouds, small_db.origins[rows], yaw)
+    db_side = dd.dequantise(small_db.descriptors[rows])
+    both = (cloud != dd.DEFAULT_GRID.empty) & (db_side != dd.DEFAULT_GRID.empty)
+    only_one = (cloud != dd.DEFAULT_GRID.empty) ^ (db_side != dd.DEFAULT_GRID.empty)
+    # measured (48 random poses): 9.8 mm mean difference over about 87 filled cells, about 5 cells
+    # filled on one side only
+    assert float((cloud - db_side).abs()[both].mean()) < 0.015
+    assert float(only_one.float().sum(1).mean()) < 0.1 * float(both.float().sum(1).mean())
 
 
 def test_save_load_roundtrip_and_refusals(body_model, small_db, m1, tmp_path):
@@ -106,6 +139,14 @@ def test_save_load_roundtrip_and_refusals(body_model, small_db, m1, tmp_path):
     save_npz_checked(tmp_path / "old.posedb.npz", arrays)
     with pytest.raises(DataFileError, match="feature version"):
         PoseDatabase.load(tmp_path / "old.posedb.npz", body_model, m1)
+    assert torch.equal(db.descriptors, small_db.descriptors) and torch.equal(db.desc_basis, small_db.desc_basis)
+    arrays = load_npz_checked(path)
+    arrays.pop("checksum_sha256")
+    for key in ("descriptor_version", "descriptors"):   # a file from before the depth descriptors
+        arrays.pop(key)
+    save_npz_checked(tmp_path / "nodesc.posedb.npz", arrays)
+    with pytest.raises(DataFileError, match="depth-descriptor version 0"):
+        PoseDatabase.load(tmp_path / "nodesc.posedb.npz", body_model, m1)
 
 
 def test_hnsw_database_round_trips(body_model, small_db, m1, tmp_path):

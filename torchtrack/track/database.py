@@ -15,7 +15,14 @@ Build steps (:meth:`PoseDatabase.build`):
 3. Grounding for the actor (pelvis height so that the lowest foot joint stands at
    its rest height above z = 0, plus the motion's jump ``lift``), then features of
    the actor's own rest mesh (:mod:`.features`), in chunks, on any device.
-4. A faiss index over the features (:mod:`.index`).
+4. Depth descriptors (:mod:`.depth_descriptor`): a coarse normalised depth image of the
+   camera-facing surface of every pose, stored as int8 codes, with a PCA projection and a
+   second faiss index over the projected descriptors.
+5. A faiss index over the features (:mod:`.index`).
+
+Lookups: :meth:`PoseDatabase.query_points` (effector features only) and
+:meth:`PoseDatabase.query_cloud` (candidates from both indices, re-ranked by effector
+distance plus a weighted descriptor distance against the observed point cloud).
 
 The file (``.posedb.npz``, pickle-free, checksummed) stores poses, features and
 frame data; loading refuses a database made for another actor (name and rest-mesh
@@ -44,6 +51,7 @@ from tqdm.auto import tqdm
 from ..body import skeleton as sk
 from ..errors import DataFileError, TorchtrackError
 from ..io_utils import load_npz_checked, save_npz_checked
+from . import depth_descriptor as dd
 from . import features as ft
 from .index import FeatureIndex
 
@@ -53,6 +61,15 @@ DB_FORMAT_VERSION = 1
 THIN_JOINTS = ("head", "lowerarm_l", "lowerarm_r", "middle_01_l", "middle_01_r", "calf_l", "calf_r",
                "ball_l", "ball_r")
 FOOT_JOINTS = ("foot_l", "ball_l", "foot_r", "ball_r")
+#: Weight of the descriptor distance in :meth:`PoseDatabase.query_cloud`'s combined score
+#: (effector distance + weight x descriptor distance, both metres). Chosen on rendered,
+#: noise-free take-1 motion frames of a 2,000-pose M1 database (80 frames, not the test's):
+#: first hit = rendered pose in 65 / 84 / 87.5 / 87.5 % for weights 8 / 32 / 128 / 10^4 (the
+#: misses at 128 are near-twin poses, 2-16 mm pelvis-aligned joint error); effector distances
+#: then only break ties between poses that look alike.
+RERANK_WEIGHT = 128.0
+#: Dimension of the PCA projection of the descriptors indexed for candidate proposals.
+DESCRIPTOR_PCA_DIMS = 32
 
 
 class PoseLookup(NamedTuple):
@@ -284,6 +301,9 @@ class PoseDatabase:
 
     origins (N, 3) and frame_yaw (N,) are each pose's feature frame in the world
     (see :mod:`.features`); vertex_ids (5,) the feature vertices; weights (5,).
+    descriptors (N, C) int8 depth-descriptor codes (:func:`depth_descriptor.dequantise`
+    gives metres), desc_vertex_ids (V,) the splatted vertices, desc_mean (C,) and
+    desc_basis (C, d) the PCA projection behind desc_index (faiss over (N, d)).
     """
 
     poses: torch.Tensor
@@ -302,6 +322,11 @@ class PoseDatabase:
     index_kind: str = "flat"
     config: dict = field(default_factory=dict)
     index: FeatureIndex | None = None
+    descriptors: torch.Tensor | None = None
+    desc_vertex_ids: torch.Tensor | None = None
+    desc_mean: torch.Tensor | None = None
+    desc_basis: torch.Tensor | None = None
+    desc_index: FeatureIndex | None = None
 
     @property
     def size(self) -> int:
@@ -342,11 +367,12 @@ class PoseDatabase:
     @classmethod
     def from_poses(cls, model, actor, poses: PoseSet, device="cpu", frame: str = "view", index: str = "hnsw",
                    chunk: int = 8192, weights: torch.Tensor | None = None, vertex_ids: torch.Tensor | None = None,
-                   progress: bool = True) -> "PoseDatabase":
+                   progress: bool = True, descriptors: bool = True) -> "PoseDatabase":
         """Ground the pose set for the actor and compute its features (chunked, on ``device``).
 
         ``weights`` (5,) scale the effectors' coordinates; ``vertex_ids`` (5,) override the
-        feature vertices (default :func:`features.feature_vertex_ids`)."""
+        feature vertices (default :func:`features.feature_vertex_ids`). ``descriptors``:
+        also compute the depth descriptors and their index (needed by :meth:`query_cloud`)."""
         dev = torch.device(device)
         m = model if model.template.device == dev else copy.deepcopy(model).to(dev)
         rest = actor.rest_vertices.to(device=dev, dtype=torch.float32)
@@ -355,7 +381,8 @@ class PoseDatabase:
         q_all = poses.poses.float()
         foot = [sk.JOINT_NAMES.index(n) for n in FOOT_JOINTS]
         foot_rest = m.rest_joints(rest[None])[0, foot, 2] - rest[:, 2].min()
-        out_q, out_f, out_o, out_y = [], [], [], []
+        dids = dd.descriptor_vertex_ids(m) if descriptors else None
+        out_q, out_f, out_o, out_y, out_d, desc_s = [], [], [], [], [], 0.0
         for i in tqdm(range(0, q_all.shape[0], chunk), desc=f"features {actor.name}", disable=not progress,
                       leave=False):
             q = q_all[i:i + chunk].to(dev).clone()
@@ -370,13 +397,28 @@ class PoseDatabase:
             out_f.append(fs.features.cpu())
             out_o.append(fs.origin.cpu())
             out_y.append(fs.yaw.cpu())
+            if descriptors:
+                t0 = time.perf_counter()
+                out_d.append(dd.quantise(dd.pose_descriptors(m, rest[None], q, fs.origin, fs.yaw, dids)).cpu())
+                desc_s += time.perf_counter() - t0
         rest_root = m.rest_joints(rest[None])[0, 0].cpu()
         db = cls(torch.cat(out_q), torch.cat(out_f).contiguous(), torch.cat(out_o), torch.cat(out_y),
                  poses.lift.float(), poses.source, ids.cpu(), w, rest_root, actor.name,
                  rest_checksum(actor.rest_vertices), model.model_checksum, frame, index,
-                 {"feature_version": ft.FEATURE_VERSION})
+                 {"feature_version": ft.FEATURE_VERSION, "descriptor_version": dd.DESCRIPTOR_VERSION,
+                  "descriptor_grid": dd.DEFAULT_GRID.to_json()})
         db.index = FeatureIndex.build(db.features, index)
+        if descriptors:
+            t0 = time.perf_counter()
+            db.descriptors, db.desc_vertex_ids = torch.cat(out_d), dids.cpu()
+            db.desc_mean, db.desc_basis = dd.fit_projection(dd.dequantise(db.descriptors), DESCRIPTOR_PCA_DIMS)
+            db.desc_index = FeatureIndex.build(db._project(dd.dequantise(db.descriptors)), index)
+            db.config.update(descriptors_s=round(desc_s, 3), descriptor_index_s=round(time.perf_counter() - t0, 3))
         return db
+
+    def _project(self, descriptors: torch.Tensor) -> torch.Tensor:
+        """PCA projections (Q, d) of descriptors (Q, C) metres."""
+        return ((descriptors.float() - self.desc_mean) @ self.desc_basis).contiguous()
 
     # ------------------------------------------------------------------ files
     def save(self, path: str | os.PathLike) -> Path:
@@ -394,6 +436,14 @@ class PoseDatabase:
         }
         if self.index is not None and self.index_kind != "flat":
             arrays["index_bytes"] = self.index.to_bytes()
+        arrays["descriptor_version"] = np.array(dd.DESCRIPTOR_VERSION)
+        if self.descriptors is not None:
+            arrays.update(descriptors=self.descriptors.numpy().astype(np.int8),
+                          desc_vertex_ids=self.desc_vertex_ids.numpy().astype(np.int64),
+                          desc_mean=self.desc_mean.numpy().astype(np.float32),
+                          desc_basis=self.desc_basis.numpy().astype(np.float32))
+            if self.desc_index is not None and self.index_kind != "flat":
+                arrays["desc_index_bytes"] = self.desc_index.to_bytes()
         return save_npz_checked(path, arrays)
 
     @classmethod
@@ -425,6 +475,18 @@ class PoseDatabase:
             db.index = FeatureIndex.from_bytes(a["index_bytes"], db.index_kind)
         else:
             db.index = FeatureIndex.build(db.features, db.index_kind)
+        version = int(a["descriptor_version"]) if "descriptor_version" in a else 0
+        if version != dd.DESCRIPTOR_VERSION:
+            raise DataFileError(path, f"pose database has depth-descriptor version {version} (0: none), this "
+                                      f"torchtrack computes version {dd.DESCRIPTOR_VERSION}: rebuild it "
+                                      "with `torchtrack build-db`")
+        if "descriptors" in a:
+            db.descriptors, db.desc_vertex_ids = t("descriptors"), t("desc_vertex_ids")
+            db.desc_mean, db.desc_basis = t("desc_mean"), t("desc_basis")
+            if "desc_index_bytes" in a:
+                db.desc_index = FeatureIndex.from_bytes(a["desc_index_bytes"], db.index_kind)
+            else:
+                db.desc_index = FeatureIndex.build(db._project(dd.dequantise(db.descriptors)), db.index_kind)
         return db
 
     # ------------------------------------------------------------------ queries
@@ -463,6 +525,50 @@ class PoseDatabase:
             poses = ft.place_poses(poses, self.rest_root, self.origins[idx.clamp(min=0)],
                                    self.frame_yaw[idx.clamp(min=0)], dst_o[:, None], yaw_t[:, None])
         return PoseLookup(idx, dist, poses, var)
+
+    def query_cloud(self, points: torch.Tensor, clouds: Sequence[torch.Tensor], yaw: torch.Tensor | float,
+                    k: int = 16, permutations: torch.Tensor | None = None, candidates: int = 64,
+                    place: bool = True, weight: float = RERANK_WEIGHT,
+                    cloud_desc: torch.Tensor | None = None) -> PoseLookup:
+        """Look up labelled effector points (Q, 5, 3) (world, as :meth:`query_points`) with the
+        observed person's point clouds (a list of Q world-frame arrays (N_i, 3), metres).
+
+        Stage 1: ``candidates`` distinct poses from the effector index (every label variant
+        of ``permutations`` (V, 5)) and ``candidates`` from the descriptor index (PCA of
+        the cloud's descriptor). Stage 2: every candidate is scored by its effector distance
+        (the best variant's, metres) plus ``weight`` x the truncated descriptor distance
+        (:func:`depth_descriptor.descriptor_distance`, metres); the k best distinct poses
+        are returned, ascending. ``distances`` (Q, k) holds the combined score, ``variant``
+        the best label variant. ``cloud_desc`` (Q, C): descriptors already computed with
+        :func:`depth_descriptor.cloud_descriptors` at the effector centroid (skips that step).
+        """
+        if self.descriptors is None:
+            raise TorchtrackError("this pose database has no depth descriptors: build it with descriptors=True")
+        Q = points.shape[0]
+        perms = torch.arange(5)[None] if permutations is None else permutations.cpu()
+        V = perms.shape[0]
+        yaw_t = torch.as_tensor(yaw, dtype=torch.float32).expand(Q)
+        fs = ft.features_from_points(points.float().cpu()[:, perms].reshape(Q * V, 5, 3),
+                                     yaw_t.repeat_interleave(V), self.weights)
+        origin = fs.origin.reshape(Q, V, 3)[:, 0]
+        if cloud_desc is None:
+            cloud_desc = dd.cloud_descriptors([c.cpu() for c in clouds], origin, yaw_t)
+        c = min(candidates, self.size)
+        eff = self.index.search(fs.features, c).indices.reshape(Q, V * c)
+        by_shape = self.desc_index.search(self._project(cloud_desc), c).indices
+        # distinct candidates: sort the ids, drop repeats (their scores would tie) by an inf score
+        idx = torch.cat([eff, by_shape], 1).clamp(min=0).sort(dim=1).values                # (Q, M)
+        dup = torch.cat([torch.zeros_like(idx[:, :1], dtype=torch.bool), idx[:, 1:] == idx[:, :-1]], 1)
+        d_eff, var = torch.cdist(fs.features.reshape(Q, V, -1), self.features[idx]).min(1)  # (Q, M)
+        d_desc = dd.descriptor_distance(cloud_desc[:, None], dd.dequantise(self.descriptors[idx]))
+        score = (d_eff + weight * d_desc).masked_fill(dup, float("inf"))
+        score, order = torch.topk(score, min(k, self.size), dim=1, largest=False, sorted=True)
+        idx, var = torch.gather(idx, 1, order), torch.gather(var, 1, order)
+        poses = self.poses[idx]
+        if place:
+            poses = ft.place_poses(poses, self.rest_root, self.origins[idx], self.frame_yaw[idx], origin[:, None],
+                                   yaw_t[:, None])
+        return PoseLookup(idx, score, poses, var)
 
 
 def _merge_variants(idx: torch.Tensor, dist: torch.Tensor, var: torch.Tensor, k: int):
