@@ -16,7 +16,9 @@ Per frame and stream (:meth:`BatchTracker.step`; streams are batched stage by st
 4. **Features and lookup**: five geodesic extrema (:mod:`.geodesic`), labelled from their
    geodesic structure (and, while tracking, also by the last pose's end effectors),
    ambiguous sides queried with swapped labels; k database poses per stream, one faiss
-   query for all streams sharing a database. A tracked stream queries at least every
+   query for all streams sharing a database; with ``depth_rerank`` (and a database with
+   depth descriptors) ``rerank_candidates`` poses per variant are re-ranked by the
+   cloud's low-resolution depth descriptor (:meth:`.database.PoseDatabase.query_cloud`). A tracked stream queries at least every
    ``lookup_every`` frames and whenever its local result scores worse than
    ``lookup_ratio`` times its running level (a cut, a jump, a slip): a frame the local
    optimisation explains well cannot be improved by a database pose.
@@ -106,6 +108,8 @@ class TrackerConfig:
     geodesic_max_pixels: int = 1200
     geodesic_max_edge: float = 0.06
     side_swaps: bool = True
+    depth_rerank: bool = True
+    rerank_candidates: int = 32
     lookup_every: int = 6
     lookup_ratio: float | None = 1.25
     lost_score: float = 0.05
@@ -355,7 +359,12 @@ class BatchTracker:
             yaw = torch.tensor([camera_yaw(self.streams[b].camera) for b in owner])
             amb = any(a for _, _, a in group)
             perms = side_swap_permutations() if (cfg.side_swaps and amb) else None
-            res = db.query_points(pts, yaw, k=cfg.k, permutations=perms, place=True)
+            if cfg.depth_rerank and getattr(db, "descriptors", None) is not None:
+                clouds = [crops[b][1] for b in owner]
+                res = db.query_cloud(pts, clouds, yaw, k=cfg.k, permutations=perms,
+                                     candidates=cfg.rerank_candidates, place=True)
+            else:
+                res = db.query_points(pts, yaw, k=cfg.k, permutations=perms, place=True)
             for b, _, _ in group:
                 sel = [i for i, o in enumerate(owner) if o == b]
                 out[b] = fu.best_distinct(res.indices[sel], res.distances[sel], res.poses[sel], cfg.k).to(
