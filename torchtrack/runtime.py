@@ -5,6 +5,11 @@ upwards to at most 32 MiB) back to the kernel, so the large temporaries of
 batched tensor code are page-faulted in afresh on every call. Raising the
 thresholds keeps freed memory in the process for reuse. The CLI and benchmark
 scripts call :func:`keep_freed_memory`; a library import changes nothing.
+
+:func:`torch_threads` runs a block with a given number of torch intra-op threads:
+the fit and the tracker are many small tensor operations, and on a shared 2-core
+machine a second OpenMP thread mostly waits for the first (measured 5-20x slower
+under load), so they default to one thread.
 """
 
 from __future__ import annotations
@@ -12,6 +17,10 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import logging
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import torch
 
 log = logging.getLogger(__name__)
 
@@ -32,3 +41,17 @@ def keep_freed_memory(threshold_bytes: int = 1 << 30) -> bool:
         return False
     log.debug("malloc keeps freed blocks up to %d bytes: %s", threshold_bytes, ok)
     return bool(ok)
+
+
+@contextmanager
+def torch_threads(num: int | None) -> Iterator[None]:
+    """Run a block with ``num`` torch intra-op threads, then restore the setting (None: no change)."""
+    before = torch.get_num_threads()
+    if num is None or num == before:
+        yield
+        return
+    torch.set_num_threads(num)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

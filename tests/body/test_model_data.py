@@ -1,6 +1,5 @@
 """The model artifact is verified at load; damaged files give clear errors naming the file."""
 
-import shutil
 
 import numpy as np
 import pytest

@@ -31,7 +31,8 @@ def add_parser(sub) -> None:
     p.add_argument("--actors", type=_names, default=None, help="comma-separated, from M1,M2,M3,F1,F2 (default: all)")
     p.add_argument("--difficulties", type=_names, default=None, help="comma-separated, from D1,D2,D3,D4 (default: all)")
     p.add_argument("--seconds", type=float, default=None, help="clip length in seconds (default 20; quick 2)")
-    p.add_argument("--preset", default=None, help="camera preset (default kinect_v1 640x480; quick kinect_v1_320)")
+    p.add_argument("--camera", "--preset", dest="preset", default=None,
+                   help="camera preset (default kinect_v1 640x480; quick kinect_v1_320)")
     p.add_argument("--surface-every", type=int, default=None,
                    help="evaluate the surface error on every n-th frame (default 10)")
     p.add_argument("--seed", type=int, default=None, help="motion and noise seed (default 0)")

@@ -45,7 +45,7 @@ def add_parser(sub) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("sequence", help="sequence folder (camera.json + depth/*.png), or an .npy/.npz stack with "
                                     "a camera.json beside it")
-    p.add_argument("--actor", help="actor file (.actor.npz) from `torchtrack fit` (not needed for --tracker baseline)")
+    p.add_argument("--actor", help="actor file (.actor.npz) from `torchtrack calibrate` (not needed for --tracker baseline)")
     p.add_argument("--db", required=True, help="pose database (.npz) built for the actor (for the baseline: for "
                                                "the mean body)")
     p.add_argument("--out", required=True, help="output folder")

@@ -33,13 +33,13 @@ CPU) when the mesh fits the points and 0.6 s when arms are off by ~10 cm, versus
 
 from __future__ import annotations
 
-from contextlib import contextmanager
-from typing import Iterator, NamedTuple, Sequence
+from typing import NamedTuple, Sequence
 
 import numpy as np
 import torch
 
 from ..errors import TorchtrackError
+from ..runtime import torch_threads
 
 
 class ClosestPoints(NamedTuple):
@@ -52,20 +52,6 @@ class ClosestPoints(NamedTuple):
     distances: torch.Tensor
     points: torch.Tensor
     faces: torch.Tensor
-
-
-@contextmanager
-def torch_threads(num: int | None) -> Iterator[None]:
-    """Run a block with ``num`` torch intra-op threads, then restore the setting (None: no change)."""
-    before = torch.get_num_threads()
-    if num is None or num == before:
-        yield
-        return
-    torch.set_num_threads(num)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 # Branch-free arithmetic masks: on CPU, float sign/clamp run ~10x faster than

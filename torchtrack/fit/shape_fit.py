@@ -37,6 +37,7 @@ import torch
 
 from ..body import Actor, BodyModel, poses as named_poses, skeleton as sk
 from ..errors import TorchtrackError
+from ..runtime import torch_threads
 from ..sensor.camera import PinholeCamera, look_at
 from .correspondences import (CloudIndex, Pairs, cloud_to_mesh, concat_pairs, find_pairs, pixel_faces,
                               plane_pairs, vertex_face_table, visible_surface)
@@ -82,6 +83,7 @@ class FitConfig:
     """Settings of :func:`fit_shape` (metres unless named otherwise)."""
 
     num_components: int = 13
+    threads: int | None = 1  # torch CPU threads for the fit (None: leave torch's setting); see runtime
     levels: tuple[Level, ...] = DEFAULT_LEVELS
     solver: SolverSettings = field(default_factory=SolverSettings)
     visibility_tol: float = 0.01
@@ -481,6 +483,11 @@ def fit_shape(frames: Sequence, camera: PinholeCamera | Sequence[PinholeCamera |
     shows a tqdm bar over the ICP rounds. Returns :class:`FitResult`; raises
     TorchtrackError on unusable input and, with ``config.check``, on an implausible fit.
     """
+    with torch_threads(config.threads):
+        return _fit_shape(frames, camera, views, model, config, initial_shape, progress)
+
+
+def _fit_shape(frames, camera, views, model, config, initial_shape, progress) -> FitResult:
     t0 = time.perf_counter()
     frames = list(frames)
     if not frames:

@@ -49,7 +49,6 @@ Shapes: B streams, H x W depth, J = 51 joints, P vertices, k hypotheses.
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import time
 from collections.abc import Sequence
@@ -62,6 +61,7 @@ from ..body import kinematics as kin
 from ..body import poses as named_poses
 from ..body import skeleton as sk
 from ..errors import TorchtrackError
+from ..runtime import torch_threads
 from ..sensor.camera import PinholeCamera
 from . import fusion as fu
 from . import local_opt as lo
@@ -254,7 +254,7 @@ class BatchTracker:
         depths = list(depths)
         if len(depths) != self.num_streams:
             raise TorchtrackError(f"{len(depths)} depth frames for {self.num_streams} streams")
-        with _threads(self.config.threads), torch.no_grad():
+        with torch_threads(self.config.threads), torch.no_grad():
             return self._step(depths)  # type: ignore[return-value]
 
     def _step(self, depths: list, only: Sequence[int] | None = None) -> list[TrackResult | None]:
@@ -568,21 +568,6 @@ class BatchTracker:
             s.held = res
         s.frame += 1
         return res
-
-
-@contextlib.contextmanager
-def _threads(n: int | None):
-    """Run with ``n`` torch threads, then restore. The tracker's tensors are small: on a shared
-    2-core machine a second OpenMP thread mostly waits for the first (measured 5-10x slower
-    per frame under load), so one thread is the default."""
-    before = torch.get_num_threads()
-    if n is not None and n != before:
-        torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        if n is not None and n != before:
-            torch.set_num_threads(before)
 
 
 def _merge_rows(state: lo.GNState, extra: lo.GNState, rows: torch.Tensor, keep_jacobian: bool = False) -> lo.GNState:
