@@ -30,11 +30,13 @@ def test_demo_writes_every_file(demo_report):
 def test_demo_numbers_are_finite_and_plausible(demo_report):
     n = json.loads((demo_report / "summary.json").read_text())["numbers"]
     assert all(math.isfinite(v) for v in n.values()), n
-    # ranges measured by the benchmark scripts (see README), with head-room for the quick mode
-    assert 0 < n["shape_error_mm"] < 20
+    # ranges the benchmarks measured (README): shape 3.9-5.3 mm over the five actors (target 8);
+    # ours 6-20 mm joint error and 19-22 mm surface error on D1-D4, with the sensor's noise floor
+    # (the oracle) at about 17 mm; quick-mode measurement: 3.9, 12.8 and 20.8 mm
+    assert 0 < n["shape_error_mm"] < 8
     assert n["shape_floor_13_mm"] < n["shape_error_mm"] + 1e-6
-    assert 0 < n["ours_joint_error_mm"] < 120 and 0 < n["baseline_joint_error_mm"] < 200
-    assert 0 < n["ours_surface_error_mm"] < 100
+    assert 0 < n["ours_joint_error_mm"] < 30 and 0 < n["baseline_joint_error_mm"] < 80
+    assert 10 < n["ours_surface_error_mm"] < 30
     assert n["ours_fps"] > 0 and n["db_personalised_build_s"] > 0
     text = (demo_report / "summary.md").read_text()
     assert f"{n['ours_joint_error_mm']:.1f} mm" in text
