@@ -15,8 +15,6 @@ import logging
 import time
 from pathlib import Path
 
-import torch
-
 from ..errors import TorchtrackError
 
 log = logging.getLogger(__name__)
@@ -121,8 +119,6 @@ def run(args) -> int:
     from ..fit import FitConfig, fit_shape
     from ..fit.report import write_report
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     camera = _camera(args)
     frames, cams = [], []
@@ -133,7 +129,7 @@ def run(args) -> int:
         log.info("loaded %s: %dx%d, %d pixels with depth", path, depth.shape[1], depth.shape[0],
                  int((depth > 0).sum()))
     model = BodyModel.load(args.model, num_components=args.components)
-    config = FitConfig(num_components=model.num_components)
+    config = FitConfig(num_components=model.num_components, threads=args.threads)
     result = fit_shape(frames, cams, _views(args, len(frames)), model=model, config=config, progress=True)
     files = write_report(args.out, result, model, args.name,
                          extra={"inputs": [str(p) for p in args.inputs], "frame": args.frame,
