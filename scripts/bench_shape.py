@@ -188,7 +188,7 @@ def main(argv=None) -> int:
     load_before = os.getloadavg()
     model = BodyModel.load(num_components=13)
     cam = benchmark_camera()
-    config = FitConfig(check=False)
+    config = FitConfig(check=False, threads=args.threads)
     impl = shape_error(model, model.template, model.template)[1]
     rows, results = [], {s: {} for s in args.sections}
     for ai, actor in enumerate(args.actors):

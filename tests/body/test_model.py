@@ -165,16 +165,21 @@ def test_actor_lookup(body_model):
         body_model.actor_vertices("X9")
 
 
-def test_forward_with_jacobian_equals_separate_calls(body_model):
+def test_forward_with_jacobian_float32_batch_matches_autograd(body_model):
+    """The float32 buffers path (per-rotating-joint weights, cached joint directions) at B=2 with
+    a vertex subset against jacfwd of the forward pass, item by item."""
     gen = torch.Generator().manual_seed(7)
     shape = torch.randn(2, 13, generator=gen)
     pose = random_pose(2, gen, at_limits=False).float()
-    out, jac = body_model.forward_with_jacobian(shape, pose)
-    ref, ref_jac = body_model(shape, pose), body_model.jacobian(shape, pose)
-    for a, b in zip(out, ref):
-        assert torch.allclose(a, b, atol=1e-6)
-    for a, b in zip(jac, ref_jac):
-        assert torch.allclose(a, b, atol=1e-6)
+    idx = torch.randperm(body_model.num_vertices, generator=gen)[:300]
+    out, jac = body_model.forward_with_jacobian(shape, pose, idx)
+    ref = body_model(shape, pose)
+    assert (out.vertices - ref.vertices).abs().max() < 1e-6
+    for b in range(2):
+        jvs, jvp = jacfwd(lambda s, q: body_model(s[None], q[None], normals=False).vertices[0, idx],
+                          argnums=(0, 1))(shape[b], pose[b])
+        assert rel_err(jac.vertices_shape[b].double(), jvs.double()) < 1e-4
+        assert rel_err(jac.vertices_pose[b].double(), jvp.double()) < 1e-4
     # skinning per rotating joint equals skinning over all 51 joint transforms
     k = body_model.joint_kinematics(shape, pose)
     joints0 = body_model.shape_rest_joints(shape)

@@ -179,6 +179,9 @@ def blend_skin(rest_vertices: torch.Tensor, transforms: torch.Tensor, weights: t
     return matvec3(M[..., :3], rest_vertices) + M[..., 3]
 
 
+_GATHER_MAX_BATCH = 16
+
+
 def vertex_face_table(faces: torch.Tensor, num_vertices: int) -> torch.Tensor:
     """Incident faces per vertex (P, D) long, padded with F (an index past the last face)."""
     F = faces.shape[0]
@@ -197,11 +200,13 @@ def vertex_face_table(faces: torch.Tensor, num_vertices: int) -> torch.Tensor:
 def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor, vertex_faces: torch.Tensor | None = None) -> torch.Tensor:
     """Area-weighted unit vertex normals (B, P, 3) of vertices (B, P, 3), faces (F, 3).
 
-    ``vertex_faces`` (P, D) from :func:`vertex_face_table` turns the scatter into a gather (faster).
+    ``vertex_faces`` (P, D) from :func:`vertex_face_table` turns the scatter into a gather, faster
+    for small batches; its (B, P, D, 3) temporary is D times the output, so batches above
+    ``_GATHER_MAX_BATCH`` keep the scatter.
     """
     a, b, c = (vertices[:, faces[:, k]] for k in range(3))
     fn = torch.linalg.cross(b - a, c - a)
-    if vertex_faces is None:
+    if vertex_faces is None or vertices.shape[0] > _GATHER_MAX_BATCH:
         n = torch.zeros_like(vertices)
         for k in range(3):
             n = n.index_add(1, faces[:, k], fn)

@@ -92,10 +92,7 @@ class BodyModel(nn.Module):
         # strict[i, s]: slot s rotates a proper ancestor of joint i (so it moves joint i)
         strict = anc[:, slot_joint] & (torch.arange(J)[:, None] != slot_joint[None])
         self.register_buffer("strict_ancestor", strict)
-        # subtree weight of each influence: w_pk if rotating joint r is an ancestor-or-self of j_pk
         rot_joints = torch.tensor(sorted(set(table.joint)))
-        in_subtree = anc[self.skin_joints][:, :, rot_joints]  # (P, K, R)
-        self.register_buffer("subtree_weights", self.skin_weights[..., None] * in_subtree)
         self.register_buffer("slot_rotating", torch.searchsorted(rot_joints, slot_joint))  # slot -> r
         rotating = sorted(set(table.joint))
         index = kin.skeleton_index(sk.JOINT_PARENTS, rotating)
@@ -186,7 +183,7 @@ class BodyModel(nn.Module):
         """Skin rest vertices (B, P, 3) with the kinematics of rest joints (B, J, 3)."""
         rot = self.rotating  # a fixed joint's skinning transform equals its rotating source's
         T = kin.skinning_transforms(kin.Kinematics(k.rotations[:, rot], k.positions[:, rot]), joints0[:, rot])
-        v = kin.blend_skin(rest_vertices, T, self._rotating_weights(rest_vertices.dtype)[0])
+        v = kin.blend_skin(rest_vertices, T, self._rotating_weights_only(rest_vertices.dtype))
         n = kin.vertex_normals(v, self.faces, self.vertex_faces) if normals else torch.zeros_like(v)
         return BodyOutput(v, n, k.positions, k.rotations)
 
@@ -222,8 +219,8 @@ class BodyModel(nn.Module):
         rest = self.rest_vertices(shape)
         joints0 = self.rest_joints(rest)
         k, E = self._kinematics(joints0, pose)
-        idx = torch.arange(self.num_vertices, device=pose.device) if vertex_indices is None else vertex_indices
-        jv_pose, jj_pose = self._pose_terms(rest[:, idx], joints0, k, E, idx)
+        idx = vertex_indices  # None: all vertices
+        jv_pose, jj_pose = self._pose_terms(rest if idx is None else rest[:, idx], joints0, k, E, idx)
         jv_shape, jj_shape = self._shape_terms(k, idx, shape.shape[-1], pose.dtype)
         out = self._skin(rest, joints0, k, normals) if posed else None
         return out, BodyJacobian(jv_shape, jv_pose, jj_shape, jj_pose)
@@ -234,8 +231,8 @@ class BodyModel(nn.Module):
         rest_vertices, pose = _broadcast(rest_vertices, pose)
         joints0 = self.rest_joints(rest_vertices)
         k, E = self._kinematics(joints0, pose)
-        idx = torch.arange(self.num_vertices, device=pose.device) if vertex_indices is None else vertex_indices
-        jv, jj = self._pose_terms(rest_vertices[:, idx], joints0, k, E, idx)
+        idx = vertex_indices  # None: all vertices
+        jv, jj = self._pose_terms(rest_vertices if idx is None else rest_vertices[:, idx], joints0, k, E, idx)
         return BodyJacobian(None, jv, None, jj)
 
     def _slot_axes_world(self, k: kin.Kinematics, E: torch.Tensor) -> torch.Tensor:
@@ -266,11 +263,17 @@ class BodyModel(nn.Module):
         """Skin weights per rotating joint (P, R) and their subtree sums (P, R), summed in dtype."""
         if dtype == torch.float32:
             return self.rotating_weights, self.subtree_weight_sum
+        w = self._rotating_weights_only(dtype)
+        return w, w @ self.rotating_subtree.to(dtype)
+
+    def _rotating_weights_only(self, dtype) -> torch.Tensor:
+        """Skin weights per rotating joint (P, R), summed in dtype."""
+        if dtype == torch.float32:
+            return self.rotating_weights
         src = self.rotation_source[self.skin_joints]
         rows = torch.arange(self.num_vertices, device=src.device)[:, None].expand_as(src)
-        w = torch.zeros(self.num_vertices, self.rotating.shape[0], dtype=dtype, device=src.device).index_put_(
+        return torch.zeros(self.num_vertices, self.rotating.shape[0], dtype=dtype, device=src.device).index_put_(
             (rows, src), self.skin_weights.to(dtype), accumulate=True)
-        return w, w @ self.rotating_subtree.to(dtype)
 
     def _unit_axes(self, dtype) -> torch.Tensor:
         """Slot axes (n, 3), re-normalised in the working dtype (Rodrigues needs exact unit axes)."""
@@ -301,7 +304,7 @@ class BodyModel(nn.Module):
         u = torch.einsum("bac,bcaid->baid", t_rot, Msub)  # (B, R, 3, 31)
         Mg = torch.einsum("brc,bcrid->brid", pivot, M)  # (B, R, 3, 31)
         G = torch.cat([N.reshape(B, 3 * R, -1), u.reshape(B, R, -1), -Mg.reshape(B, R, -1)], 1)
-        full = idx.shape[0] == self.num_vertices
+        full = idx is None  # vertex ids (V,), or None for all vertices
         w, wsub = self._rotating_weights(dt)
         w, wsub = (w, wsub) if full else (w[idx], wsub[idx])  # (V, R) each
         feats = torch.cat([(w[:, :, None] * rest_v[:, :, None]).reshape(B, V, 3 * R),
@@ -314,7 +317,7 @@ class BodyModel(nn.Module):
         jj[..., :3] = eye
         return jv, jj
 
-    def _shape_terms(self, k: kin.Kinematics, idx: torch.Tensor, S: int, dtype):
+    def _shape_terms(self, k: kin.Kinematics, idx: torch.Tensor | None, S: int, dtype):
         """d/d shape of vertices (B, V, 3, S) and joints (B, J, 3, S).
 
         Rest vertices move by D_s, rest joints by dO_s (regressed); the joint positions'
@@ -332,8 +335,8 @@ class BodyModel(nn.Module):
         dg = dg.reshape(B, S, J, 3).permute(0, 2, 3, 1)  # (B, J, 3, S)
         dO_rot = dO[:, self.rotating].permute(1, 2, 0)  # (R, 3, S)
         dt_rot = dg[:, self.rotating] - R_rot @ dO_rot  # (B, R, 3, S)
-        full = idx.shape[0] == self.num_vertices
-        w = self._rotating_weights(dtype)[0]
+        full = idx is None  # vertex ids (V,), or None for all vertices
+        w = self._rotating_weights_only(dtype)
         w = w if full else w[idx]  # (V, R)
         Rbar = (w @ R_rot.reshape(B, -1, 9)).reshape(B, -1, 3, 3)  # (B, V, 3, 3)
         Dv = (D if full else D[:, idx]).permute(1, 2, 0)  # (V, 3, S)

@@ -544,6 +544,9 @@ class PoseDatabase:
         """
         if self.descriptors is None:
             raise TorchtrackError("this pose database has no depth descriptors: build it with descriptors=True")
+        if self.frame != "view":
+            raise TorchtrackError(f"depth re-ranking needs a 'view'-frame database (descriptors are taken along "
+                                  f"the camera's heading); this one uses frame {self.frame!r}: use query_points")
         Q = points.shape[0]
         perms = torch.arange(5)[None] if permutations is None else permutations.cpu()
         V = perms.shape[0]
@@ -557,12 +560,14 @@ class PoseDatabase:
         eff = self.index.search(fs.features, c).indices.reshape(Q, V * c)
         by_shape = self.desc_index.search(self._project(cloud_desc), c).indices
         # distinct candidates: sort the ids, drop repeats (their scores would tie) by an inf score
-        idx = torch.cat([eff, by_shape], 1).clamp(min=0).sort(dim=1).values                # (Q, M)
+        idx = torch.cat([eff, by_shape], 1).sort(dim=1).values                             # (Q, M)
         dup = torch.cat([torch.zeros_like(idx[:, :1], dtype=torch.bool), idx[:, 1:] == idx[:, :-1]], 1)
+        dup |= idx < 0  # faiss pads missing neighbours with -1
+        idx = idx.clamp(min=0)
         d_eff, var = torch.cdist(fs.features.reshape(Q, V, -1), self.features[idx]).min(1)  # (Q, M)
         d_desc = dd.descriptor_distance(cloud_desc[:, None], dd.dequantise(self.descriptors[idx]))
         score = (d_eff + weight * d_desc).masked_fill(dup, float("inf"))
-        score, order = torch.topk(score, min(k, self.size), dim=1, largest=False, sorted=True)
+        score, order = torch.topk(score, min(k, self.size, score.shape[1]), dim=1, largest=False, sorted=True)
         idx, var = torch.gather(idx, 1, order), torch.gather(var, 1, order)
         poses = self.poses[idx]
         if place:

@@ -359,7 +359,7 @@ class BatchTracker:
             yaw = torch.tensor([camera_yaw(self.streams[b].camera) for b in owner])
             amb = any(a for _, _, a in group)
             perms = side_swap_permutations() if (cfg.side_swaps and amb) else None
-            if cfg.depth_rerank and getattr(db, "descriptors", None) is not None:
+            if cfg.depth_rerank and getattr(db, "descriptors", None) is not None and db.frame == "view":
                 clouds = [crops[b][1] for b in owner]
                 res = db.query_cloud(pts, clouds, yaw, k=cfg.k, permutations=perms,
                                      candidates=cfg.rerank_candidates, place=True)
