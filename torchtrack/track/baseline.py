@@ -18,10 +18,12 @@ the pelvis lands on its un-scaled position (angles are unchanged).
 
 The database passed in must be built for ``Actor.mean(model)``; the actor given to the
 tracker is ignored for modelling (the baseline does not know the person's shape).
+Everything else is the personalised tracker's machinery, the database's depth-descriptor
+re-ranking included (not part of Baak et al.), so that a comparison isolates the body.
 
 The module also holds the benchmark runner's factories for every tracker kind
 (:func:`tracker_builder` and the registry builders ``personalised_builder``,
-``baseline_builder``, ``local_only_builder``, ``db_only_builder``).
+``fitted_builder``, ``baseline_builder``, ``local_only_builder``, ``db_only_builder``).
 """
 
 from __future__ import annotations
