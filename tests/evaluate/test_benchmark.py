@@ -30,13 +30,7 @@ AXIAL_ONLY = KinectV1Noise(lateral_sigma_px=0.0, quantise=False, shadows=False, 
                            grazing_start_deg=90.0)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    # The exact closest-point search runs many small kernels: on shared cores one thread is faster.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")  # the exact closest-point search: many small kernels
 
 
 @pytest.fixture(scope="module")

@@ -11,13 +11,9 @@ from torchtrack.sensor.camera import camera_preset, look_at
 from fit_helpers import NEAR_EYE, NEAR_TARGET, render_frames
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """These tests run many small ops; one thread avoids OpenMP oversubscription on shared CPUs."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+@pytest.fixture(autouse=True, scope="module")
+def _fit_on_one_thread(one_thread):
+    """Every fit test runs on one torch thread (see ``one_thread``)."""
 
 
 @pytest.fixture(scope="session")

@@ -29,14 +29,3 @@ def camera():
 @pytest.fixture()
 def gen():
     return torch.Generator().manual_seed(0)
-
-
-@pytest.fixture(scope="module")
-def one_thread():
-    """Run a module's tests on one torch thread: the database tests are many small tensor ops,
-    which a second thread slows down (measured 0.5 s vs 11 s for a 300-pose build on a
-    loaded 2-core machine)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)

@@ -82,3 +82,14 @@ def test_vertex_subset_lbs_equals_full_skinning(body_model, m1, gen):
     full = body_model.pose_rest(m1.rest_vertices[None], q, normals=False).vertices[:, ids]
     torch.testing.assert_close(dd._posed_vertices(body_model, m1.rest_vertices[None], q, ids), full,
                                atol=1e-5, rtol=0)
+
+
+def test_cloud_descriptors_reuse_repeated_rows_exactly():
+    g = torch.Generator().manual_seed(5)
+    a = torch.rand(500, 3, generator=g) * torch.tensor([0.5, 0.1, 1.7])
+    b = torch.rand(400, 3, generator=g) * torch.tensor([0.6, 0.1, 1.5])
+    origins = torch.tensor([[0.1, 0.0, 0.0], [0.1, 0.0, 0.0], [0.0, 0.05, 0.0], [0.1, 0.0, 0.0]])
+    got = dd.cloud_descriptors([a, a, a, b], origins, 0.0)
+    ref = torch.stack([dd.cloud_descriptor(c, o, torch.tensor(0.0)) for c, o in zip([a, a, a, b], origins)])
+    assert torch.equal(got, ref)
+    assert not torch.equal(got[0], got[2])  # another origin is computed afresh, not reused

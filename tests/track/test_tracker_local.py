@@ -29,13 +29,7 @@ def _random_pose(gen, batch=1, scale=0.4):
     return torch.maximum(torch.minimum(q, hi), lo_)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Small tensors: one torch thread is faster than two on a shared 2-core machine (as in the tracker)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

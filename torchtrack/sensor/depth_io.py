@@ -38,6 +38,7 @@ import logging
 import os
 import shutil
 import tempfile
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, NamedTuple, Sequence as SequenceT
@@ -205,7 +206,7 @@ def load_depth_array(path: str | Path, depth_scale: float | None = None,
 
 
 # ------------------------------------------------------------------------ sequences
-class DepthSequence:
+class DepthSequence(ABC):
     """Common interface: len, integer indexing (negative allowed) -> Frame, iteration,
     ``camera``, ``timestamps`` (T,) seconds, ``stack(start, stop)`` -> (T', H, W)."""
 
@@ -215,8 +216,9 @@ class DepthSequence:
     def __len__(self) -> int:
         return len(self.timestamps)
 
-    def depth(self, index: int) -> torch.Tensor:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abstractmethod
+    def depth(self, index: int) -> torch.Tensor:
+        """Depth (H, W) float32 metres of frame ``index`` (0 = no reading)."""
 
     def _index(self, index: int) -> int:
         n = len(self)

@@ -190,11 +190,22 @@ def cloud_descriptor(cloud: torch.Tensor, origin: torch.Tensor, yaw: float | tor
 
 def cloud_descriptors(clouds, origins: torch.Tensor, yaw: float | torch.Tensor,
                       grid: DescriptorGrid = DEFAULT_GRID) -> torch.Tensor:
-    """Descriptors (Q, C) of Q clouds (a list of (N_i, 3)) with origins (Q, 3) and yaw (Q,) or a float."""
+    """Descriptors (Q, C) of Q clouds (a list of (N_i, 3)) with origins (Q, 3) and yaw (Q,) or a float.
+
+    Rows that repeat the same cloud object with the same origin and yaw (e.g. one person queried
+    with two labellings of the same extrema) share one computation."""
     yaw_t = torch.as_tensor(yaw, dtype=torch.float32).expand(len(clouds))
     if len(clouds) != origins.shape[0]:
         raise TorchtrackError(f"{len(clouds)} clouds but {origins.shape[0]} origins")
-    return torch.stack([cloud_descriptor(c, origins[i], yaw_t[i], grid) for i, c in enumerate(clouds)])
+    done: dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
+    rows = []
+    for i, c in enumerate(clouds):
+        hit = done.get(id(c))
+        if hit is None or not (torch.equal(hit[0], origins[i]) and torch.equal(hit[1], yaw_t[i])):
+            hit = (origins[i], yaw_t[i], cloud_descriptor(c, origins[i], yaw_t[i], grid))
+            done[id(c)] = hit
+        rows.append(hit[2])
+    return torch.stack(rows)
 
 
 def _posed_vertices(model, rest_vertices: torch.Tensor, poses: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:

@@ -67,7 +67,8 @@ from . import fusion as fu
 from . import local_opt as lo
 from .features import camera_yaw, effector_joint_points, side_swap_permutations
 from .geodesic import label_by_reference
-from .smoothing import OneEuroConfig, OneEuroFilter, constant_velocity, unwrap_yaw
+from .smoothing import OneEuroFilter, constant_velocity, unwrap_yaw
+from .tracker_records import MODES, STAGES, StageTimings, TrackerConfig, TrackResult
 
 log = logging.getLogger(__name__)
 
@@ -81,84 +82,6 @@ __all__ = [
     "TrackerConfig",
     "create_tracker",
 ]
-
-MODES = ("full", "local", "database")
-STAGES = ("segment", "features", "lookup", "local", "fusion", "refine", "output")
-
-
-@dataclass(frozen=True)
-class TrackerConfig:
-    """Tracker settings (metres, seconds). See the module docstring for the stages."""
-
-    mode: str = "full"
-    k: int = 8
-    num_tracking_vertices: int = 600
-    local_iterations: int = 2
-    refine_iterations: int = 1
-    database_iterations: int = 3
-    init_iterations: int = 6
-    init_yaws: tuple[float, ...] = (1.5708, -1.5708, 3.1416)
-    prediction_gain: float = 0.5
-    process_width: int | None = 320
-    max_cloud_points: int = 2500
-    min_points: int = 150
-    gate_radius: float = 1.2
-    roi_margin: float = 0.25
-    min_component: int = 20
-    geodesic_max_pixels: int = 1200
-    geodesic_max_edge: float = 0.06
-    side_swaps: bool = True
-    depth_rerank: bool = True
-    rerank_candidates: int = 32
-    lookup_every: int = 6
-    lookup_ratio: float | None = 1.25
-    lost_score: float = 0.05
-    lost_after: int = 3
-    return_vertices: bool = True
-    threads: int | None = 1  # torch intra-op threads while stepping (None: leave torch's setting)
-    fps: float = 30.0
-    seed: int = 0
-    local: lo.LocalOptConfig = field(default_factory=lo.LocalOptConfig)
-    fusion: fu.FusionConfig = field(default_factory=fu.FusionConfig)
-    smoothing: OneEuroConfig = field(default_factory=OneEuroConfig)
-    segment_kwargs: dict = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise TorchtrackError(f"tracker mode must be one of {MODES}, got {self.mode!r}")
-
-
-@dataclass(frozen=True)
-class StageTimings:
-    """Wall time per stage in milliseconds (for a batch: the whole batch's time)."""
-
-    segment_ms: float = 0.0
-    features_ms: float = 0.0
-    lookup_ms: float = 0.0
-    local_ms: float = 0.0
-    fusion_ms: float = 0.0
-    refine_ms: float = 0.0
-    output_ms: float = 0.0
-    total_ms: float = 0.0
-
-
-@dataclass(frozen=True)
-class TrackResult:
-    """One stream's frame: pose (31,) world; joints (J, 3) world; vertices (P, 3) world or None;
-    confidence in [0, 1]; lost; score (metres, the fused symmetric distance; nan when lost);
-    source ("local", "database", "init", "lost"); num_points in the segmented cloud; timings."""
-
-    frame: int
-    pose: torch.Tensor
-    joints: torch.Tensor
-    vertices: torch.Tensor | None
-    confidence: float
-    lost: bool
-    score: float
-    source: str
-    num_points: int
-    timings: StageTimings
-
 
 @dataclass
 class _Stream:
