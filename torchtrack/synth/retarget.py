@@ -2,14 +2,25 @@
 
 Steps (:func:`import_bvh`):
 
+0. Skeleton map (:mod:`torchtrack.synth.skeleton_maps`): detected from the joint names
+   (CMU, CC_Base, Mixamo, ours) or given (a map, a built-in name, a JSON file). Leading
+   T-pose frames (arms straight along the shoulder line, which converters prepend) are
+   dropped when the map says its files carry them (``cc_base``) or ``drop_tpose=True``.
 1. Forward kinematics of the file (:func:`bvh.forward_kinematics`) gives global
    joint positions and rotations in the file's frame.
 2. Frame: a Y-up file (CMU, most BVH, our writer) maps to our frame by
    ``(X, Y, Z) -> (X, -Z, Y)`` (+Y up becomes +Z, a +Z-facing body faces -Y);
-   ``up="z"`` takes the file's axes as ours. Rotations become ``A R A^T``.
-3. Scale: source positions are multiplied by ``s = sum(our bone lengths) /
-   sum(source bone lengths)`` over the mapped bones, which scales the source
-   skeleton (and its root translation) to the actor; file units cancel.
+   ``up="z"`` takes the file's axes as ours; ``"auto"`` picks the axis along which the
+   head is farthest from the feet over the motion. Rotations become ``A R A^T``.
+3. Rest geometry and scale: the source's rest posture is its zero pose, or for rigs
+   whose zero pose is no posture (CC_Base: every bone along its parent's +Y) the
+   motion's median bone lengths and the map's rest directions. Units are detected
+   from the head joint's height above the feet (:func:`detect_units`: m, cm, mm,
+   inches, CMU units) unless the map states them. Source positions are multiplied by
+   ``s = sum(our bone lengths) / sum(source bone lengths)`` over the mapped bones,
+   which scales the source skeleton (and its root translation) to the actor
+   (``size="actor"``, default; file units cancel), or by the file's metres per unit
+   (``size="source"``).
 4. Resample to ``fps`` (positions linearly, the head rotation by slerp).
 5. Optionally turn the motion about +Z so that the first frame faces -Y and
    move it so that the first frame's hips are above the origin.
@@ -37,7 +48,6 @@ import copy
 import logging
 import math
 import os
-from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -48,137 +58,14 @@ from ..body import skeleton as sk
 from ..errors import TorchtrackError
 from .bvh import OURS_TO_YUP, BvhData, forward_kinematics, read_bvh, rest_positions
 from .motions import Motion, ground_poses, lift_of, posed_joints
+from .skeleton_maps import (CMU_METRES_PER_UNIT, SKELETON_MAPS, ResolvedMap, SkeletonMap, as_skeleton_map,
+                            describe_unmapped, detect_map, resolve_map)
 
 log = logging.getLogger(__name__)
 
-#: CMU units to metres (the CMU database's documented scale).
-CMU_METRES_PER_UNIT = 0.056444
-
-
-@dataclass(frozen=True)
-class SkeletonMap:
-    """How a source skeleton corresponds to ours.
-
-    joints: our joint -> candidate source names (the first present is used; names
-    match case-insensitively, after dropping a ``namespace:`` prefix);
-    position_weights: our joint -> weight of its position residual (absent = 0);
-    bones: (our joint, our joint, weight) whose direction is matched to the source's;
-    head: candidate source joints whose rotation drives our head orientation;
-    prior_weights: DoF name -> weight of a pull towards 0 (metres per radian), which
-    settles redundancies such as pelvis pitch against spine flexion;
-    relative_bones: bones whose direction is transferred *relative to the rest poses*
-    (our rest direction turned by the rotation that takes the source's rest direction to
-    its current one), for bones whose rest directions differ by skeleton design (the
-    spine's curve, the feet) while both rest poses mean the same posture; the other
-    bones copy the source's absolute direction (limbs, whose rest poses differ: A-pose
-    against arms down or T-pose).
-    """
-
-    name: str
-    joints: dict[str, tuple[str, ...]]
-    position_weights: dict[str, float] = field(default_factory=dict)
-    bones: tuple[tuple[str, str, float], ...] = ()
-    head: tuple[str, ...] = ()
-    head_weight: float = 1.0
-    prior_weights: dict[str, float] = field(default_factory=dict)
-    relative_bones: tuple[tuple[str, str], ...] = ()
-
-
-def _torchtrack_map() -> SkeletonMap:
-    names = sk.JOINT_NAMES
-    bones = tuple((names[p], names[j], 1.0) for j, p in enumerate(sk.JOINT_PARENTS) if p >= 0)
-    return SkeletonMap("torchtrack", {n: (n,) for n in names}, {n: 1.0 for n in names}, bones, ("head",))
-
-
-def _cmu_map() -> SkeletonMap:
-    """CMU as converted to BVH (classic ``LeftUpLeg`` names and the ``LeftHip``/``LeftElbow`` variant),
-    also Mixamo-style names."""
-    j: dict[str, tuple[str, ...]] = {"pelvis": ("Hips", "Hip", "pelvis"),
-                                     "spine_03": ("Spine2", "Spine1", "Chest2", "Chest"), "head": ("Head",)}
-    for s, side in (("l", "Left"), ("r", "Right")):
-        c = side[0]
-        j |= {f"thigh_{s}": (f"{side}UpLeg", f"{side}Hip"), f"calf_{s}": (f"{side}Leg", f"{side}Knee"),
-              f"foot_{s}": (f"{side}Foot", f"{side}Ankle"), f"ball_{s}": (f"{side}ToeBase", f"{side}Toe"),
-              f"upperarm_{s}": (f"{side}Arm", f"{side}Shoulder"), f"lowerarm_{s}": (f"{side}ForeArm", f"{side}Elbow"),
-              f"hand_{s}": (f"{side}Hand", f"{side}Wrist"),
-              f"middle_01_{s}": (f"{side}HandMiddle1", f"{side}FingerBase", f"{c}Fingers", f"{side}HandIndex1")}
-    # The source's hip joints place the pelvis; everything else follows bone directions only,
-    # as the proportions differ (CMU's trunk is short, its hip joints sit low).
-    w = {"thigh_l": 1.0, "thigh_r": 1.0}
-    bones = [("thigh_l", "thigh_r", 1.0), ("upperarm_r", "upperarm_l", 1.0), ("pelvis", "spine_03", 1.0),
-             ("spine_03", "head", 1.0)]
-    for s in "lr":
-        bones += [(f"thigh_{s}", f"calf_{s}", 1.0), (f"calf_{s}", f"foot_{s}", 1.0), (f"foot_{s}", f"ball_{s}", 0.5),
-                  (f"upperarm_{s}", f"lowerarm_{s}", 1.0), (f"lowerarm_{s}", f"hand_{s}", 1.0),
-                  (f"hand_{s}", f"middle_01_{s}", 0.3)]  # our wrist is a hinge: the hand only roughly follows
-    prior = {n: 0.05 for n in ("root_pitch", "root_roll", "spine_flex", "spine_lateral", "spine_twist")}
-    relative = (("pelvis", "spine_03"), ("spine_03", "head"), ("foot_l", "ball_l"), ("foot_r", "ball_r"))
-    return SkeletonMap("cmu", j, w, tuple(bones), ("Head",), prior_weights=prior, relative_bones=relative)
-
-
-SKELETON_MAPS: dict[str, SkeletonMap] = {"torchtrack": _torchtrack_map(), "cmu": _cmu_map()}
-
-
-class ResolvedMap(NamedTuple):
-    """A map applied to one file: our (M,) and source (M,) joint indices, position weights (M,),
-    bones (B, 2) into the M mapped joints, their weights (B,) and relative flags (B,) bool,
-    source head joint (-1 = none), prior weights (31,)."""
-
-    name: str
-    ours: torch.Tensor
-    source: torch.Tensor
-    weights: torch.Tensor
-    bones: torch.Tensor
-    bone_weights: torch.Tensor
-    relative: torch.Tensor
-    head: int
-    prior: torch.Tensor
-
-
-def _key(name: str) -> str:
-    return name.rsplit(":", 1)[-1].lower()
-
-
-def resolve_map(smap: SkeletonMap, bvh: BvhData) -> ResolvedMap:
-    """Look the map's source names up in ``bvh`` (raises when fewer than 8 joints match)."""
-    lookup = {_key(n): i for i, n in enumerate(bvh.names) if not bvh.joints[i].is_end}
-    ours, src = [], []
-    for our_name, candidates in smap.joints.items():
-        hit = next((lookup[_key(c)] for c in candidates if _key(c) in lookup), None)
-        if hit is not None:
-            ours.append(sk.JOINT_NAMES.index(our_name))
-            src.append(hit)
-    if len(ours) < 8:
-        raise TorchtrackError(f"{bvh.path or 'BVH'}: only {len(ours)} joints match the {smap.name!r} skeleton map")
-    pos = {o: k for k, o in enumerate(ours)}
-    bones = [(pos[a], pos[b], w) for a, b, w in ((sk.JOINT_NAMES.index(x), sk.JOINT_NAMES.index(y), w)
-                                                 for x, y, w in smap.bones) if a in pos and b in pos]
-    head = next((lookup[_key(c)] for c in smap.head if _key(c) in lookup), -1)
-    weights = [smap.position_weights.get(sk.JOINT_NAMES[o], 0.0) for o in ours]
-    prior = torch.tensor([smap.prior_weights.get(n, 0.0) for n in sk.DOF_NAMES], dtype=torch.float64)
-    f64 = lambda a: torch.tensor(a, dtype=torch.float64)
-    relative = {(sk.JOINT_NAMES.index(x), sk.JOINT_NAMES.index(y)) for x, y in smap.relative_bones}
-    rel = lambda ab: (ours[ab[0]], ours[ab[1]]) in relative
-    return ResolvedMap(smap.name, torch.tensor(ours), torch.tensor(src), f64(weights),
-                       torch.tensor([b[:2] for b in bones], dtype=torch.long).reshape(-1, 2),
-                       f64([b[2] for b in bones]), torch.tensor([rel(b[:2]) for b in bones], dtype=torch.bool),
-                       head, prior)
-
-
-def detect_map(bvh: BvhData) -> SkeletonMap:
-    """The skeleton map matching most of the file's joint names."""
-    best, score = None, -1
-    for smap in SKELETON_MAPS.values():
-        try:
-            n = len(resolve_map(smap, bvh).ours) / len(smap.joints)
-        except TorchtrackError:
-            continue
-        if n > score:
-            best, score = smap, n
-    if best is None:
-        raise TorchtrackError(f"{bvh.path or 'BVH'}: joint names match no known skeleton "
-                              f"({', '.join(SKELETON_MAPS)}); pass a SkeletonMap")
-    return best
+__all__ = ["CMU_METRES_PER_UNIT", "SKELETON_MAPS", "ImportResult", "ResolvedMap", "SkeletonMap", "Targets",
+           "build_targets", "detect_map", "detect_units", "import_bvh", "leading_tpose_frames", "resolve_map",
+           "solve_poses"]
 
 
 # ------------------------------------------------------------------------------ targets
@@ -192,18 +79,156 @@ class Targets(NamedTuple):
     lift: torch.Tensor
 
 
-def _frame_matrix(up: str, bvh: BvhData, rmap: ResolvedMap) -> np.ndarray:
-    if up == "auto":
-        rest = rest_positions(bvh)
-        legs = [s for o, s in zip(rmap.ours.tolist(), rmap.source.tolist()) if sk.JOINT_NAMES[o].startswith("foot")]
-        top = [s for o, s in zip(rmap.ours.tolist(), rmap.source.tolist()) if sk.JOINT_NAMES[o] in ("head", "spine_03")]
-        axis = np.abs(rest[top].mean(0) - rest[legs].mean(0)) if legs and top else np.array([0.0, 1.0, 0.0])
-        up = "xyz"[int(np.argmax(axis))]
+class SourceRest(NamedTuple):
+    """The source's rest geometry over the mapped joints, file units, our frame: bone lengths (B,),
+    unit bone directions (B, 3) (used for relative bones) and joint heights (M,) above the lowest."""
+
+    lengths: np.ndarray
+    directions: np.ndarray
+    heights: np.ndarray
+
+
+class BuiltTargets(NamedTuple):
+    """targets; scale (metres of actor per file unit); metres_per_unit of the file (nan: unknown);
+    units (name, "" unknown); source_height_m (head joint above the feet, metres; nan: unknown)."""
+
+    targets: Targets
+    scale: float
+    metres_per_unit: float
+    units: str
+    source_height_m: float
+
+
+#: Candidate file units (name, metres per unit), told apart by the height of the head joint above
+#: the feet, which lies in [0.9, 2.0] m for anyone from a child to a tall adult. The ranges do not
+#: overlap: CMU units (about 2.2 inches) cover 16-35 units, inches 35-79, centimetres 90-200.
+UNITS = (("m", 1.0), ("cm", 0.01), ("mm", 0.001), ("inch", 0.0254), ("cmu", CMU_METRES_PER_UNIT))
+HEAD_HEIGHT_RANGE_M = (0.9, 2.0)
+
+
+def detect_units(head_height: float) -> tuple[str, float]:
+    """(name, metres per unit) of the file units in which the head joint stands ``head_height``
+    above the feet; ("", nan) when no candidate of :data:`UNITS` gives a human height."""
+    lo, hi = HEAD_HEIGHT_RANGE_M
+    for name, mpu in UNITS:
+        if lo <= head_height * mpu <= hi:
+            return name, mpu
+    return "", math.nan
+
+
+def _indices(rmap: ResolvedMap, *prefixes: str) -> list[int]:
+    return [k for k, o in enumerate(rmap.ours.tolist()) if sk.JOINT_NAMES[o].startswith(prefixes)]
+
+
+def _up_axis(pos: np.ndarray, rmap: ResolvedMap) -> str:
+    """The file axis (x, y or z) along which the head (or chest) is farthest from the feet, positions (T, M, 3)."""
+    legs, top = _indices(rmap, "foot"), _indices(rmap, "head", "spine_03")
+    if not legs or not top:
+        return "y"
+    axis = np.abs(np.median(pos[:, top].mean(1) - pos[:, legs].mean(1), axis=0))
+    return "xyz"[int(np.argmax(axis))]
+
+
+def _frame_matrix(up: str) -> np.ndarray:
     if up == "y":
         return OURS_TO_YUP.T
     if up == "z":
         return np.eye(3)
     raise TorchtrackError(f"up axis must be 'y', 'z' or 'auto', got {up!r}")
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=-1, keepdims=True).clip(1e-12)
+
+
+def source_rest(bvh: BvhData, rmap: ResolvedMap, pos: np.ndarray, A: np.ndarray) -> SourceRest:
+    """The source's rest geometry: its zero pose (``rest_pose == "zero"``) or, for rigs whose zero
+    pose is no posture (``"motion"``), bone lengths as medians over the motion pos (T, M, 3) (our
+    frame), the map's rest directions and each joint's 5 % height level."""
+    b = rmap.bones.numpy()
+    if rmap.rest_pose == "zero":
+        rest = rest_positions(bvh)[rmap.source.numpy()] @ A.T
+        v = rest[b[:, 1]] - rest[b[:, 0]]
+        return SourceRest(np.linalg.norm(v, axis=-1), _unit(v), rest[:, 2] - rest[:, 2].min())
+    lengths = np.median(np.linalg.norm(pos[:, b[:, 1]] - pos[:, b[:, 0]], axis=-1), axis=0)
+    given = rmap.rest_directions.numpy()
+    missing = rmap.relative.numpy() & (np.abs(given).sum(-1) == 0)
+    if missing.any():
+        raise TorchtrackError(f"{bvh.path or 'BVH'}: skeleton map {rmap.name!r} has rest_pose 'motion' but no "
+                              f"rest direction for relative bone(s) {b[missing].tolist()}")
+    heights = np.percentile(pos[..., 2], 5, axis=0)
+    return SourceRest(lengths, _unit(given), heights - heights.min())
+
+
+def _head_height(pos: np.ndarray, rest: SourceRest, rmap: ResolvedMap) -> float:
+    """Median height (file units) of the head joint above the source's lowest foot joint (nan: unmapped)."""
+    head, feet = _indices(rmap, "head"), _indices(rmap, "foot_", "ball_")
+    if not head or not feet:
+        return math.nan
+    floor = (pos[:, feet, 2] - rest.heights[feet]).min(1)
+    return float(np.median(pos[:, head[0], 2] - floor) + 0.0)
+
+
+def build_targets(bvh: BvhData, rmap: ResolvedMap, rest_joints: torch.Tensor, fps: float, up: str = "auto",
+                  align_heading: bool = True, recenter: bool = True, metres_per_unit: float | None = None,
+                  size: str = "actor") -> BuiltTargets:
+    """Targets for our body with rest joints (51, 3), as a :class:`BuiltTargets`.
+
+    ``size="actor"`` scales the source to the body's bone lengths; ``"source"`` keeps its metric size
+    (file units times ``metres_per_unit``, detected by :func:`detect_units` when None).
+    """
+    pos_file, rot = forward_kinematics(bvh)
+    src = rmap.source.numpy()
+    A = _frame_matrix(_up_axis(pos_file[:, src], rmap) if up == "auto" else up)
+    pos = pos_file[:, src] @ A.T
+    rest = source_rest(bvh, rmap, pos, A)
+    ours = rest_joints.double().cpu().numpy()[rmap.ours.numpy()]
+    b = rmap.bones.numpy()
+    len_ours = np.linalg.norm(ours[b[:, 1]] - ours[b[:, 0]], axis=-1)
+    keep = rest.lengths > 1e-9 * max(1.0, rest.lengths.max())
+    height = _head_height(pos, rest, rmap)
+    units, mpu = detect_units(height)
+    if metres_per_unit is not None:
+        if units and not math.isclose(mpu, metres_per_unit, rel_tol=0.05):
+            log.warning("%s: the map says %.4g m per unit, the skeleton's height suggests %s", bvh.path,
+                        metres_per_unit, units)
+        units = next((n for n, m in UNITS if math.isclose(m, metres_per_unit, rel_tol=1e-6)), "map")
+        mpu = metres_per_unit
+    if size == "actor":
+        scale = float(len_ours[keep].sum() / rest.lengths[keep].sum())
+    elif size == "source":
+        if not mpu > 0:
+            raise TorchtrackError(f"{bvh.path or 'BVH'}: size='source' needs the file's units, which could not be "
+                                  f"detected (head {height:.4g} units above the feet); give metres_per_unit")
+        scale = mpu
+    else:
+        raise TorchtrackError(f"size must be 'actor' or 'source', got {size!r}")
+    pos = pos * scale
+    t_src = np.arange(bvh.num_frames) * bvh.frame_time
+    n_out = math.floor(t_src[-1] * fps + 1e-3) + 1 if bvh.num_frames > 1 else 1
+    t = np.minimum(np.arange(n_out) / fps, t_src[-1])
+    pos = _resample(t_src, t, pos) if bvh.num_frames > 1 else pos
+    head = None
+    if rmap.head >= 0:
+        Rh = A @ rot[:, rmap.head] @ A.T
+        head = Slerp(t_src, Rotation.from_matrix(Rh))(t).as_matrix() if bvh.num_frames > 1 else Rh
+    if align_heading:
+        yaw = _heading(pos, rmap)
+        c, s = math.cos(-yaw), math.sin(-yaw)
+        Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        pos = pos @ Rz.T
+        head = None if head is None else Rz @ head
+    if recenter:
+        pos[..., :2] -= pos[0].mean(0)[:2] - ours.mean(0)[:2]
+    dirs = _unit(pos[:, b[:, 1]] - pos[:, b[:, 0]])
+    rel = rmap.relative.numpy()
+    if rel.any():
+        our_rest = _unit(ours[b[rel, 1]] - ours[b[rel, 0]])
+        dirs[:, rel] = _rotate_like(rest.directions[rel], dirs[:, rel], our_rest)
+    dirs[:, ~keep] = 0.0
+    f64 = lambda a: None if a is None else torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float64)
+    targets = Targets(f64(pos), f64(dirs), f64(head), f64(_source_lift(pos, rest.heights * scale, rmap)))
+    return BuiltTargets(targets, scale, mpu, units, height * mpu if mpu > 0 else math.nan)
 
 
 def _resample(times_src: np.ndarray, times: np.ndarray, values: np.ndarray) -> np.ndarray:
@@ -224,55 +249,12 @@ def _heading(positions: np.ndarray, rmap: ResolvedMap) -> float:
     return 0.0
 
 
-def build_targets(bvh: BvhData, rmap: ResolvedMap, rest_joints: torch.Tensor, fps: float, up: str = "auto",
-                  align_heading: bool = True, recenter: bool = True) -> tuple[Targets, float]:
-    """Targets for our body with rest joints (51, 3); also returns the scale s (metres per file unit)."""
-    A = _frame_matrix(up, bvh, rmap)
-    pos, rot = forward_kinematics(bvh)
-    src = rmap.source.numpy()
-    pos = pos[:, src] @ A.T
-    rest_src = rest_positions(bvh)[src] @ A.T
-    ours = rest_joints.double().cpu().numpy()[rmap.ours.numpy()]
-    b = rmap.bones.numpy()
-    len_ours = np.linalg.norm(ours[b[:, 1]] - ours[b[:, 0]], axis=-1)
-    len_src = np.linalg.norm(rest_src[b[:, 1]] - rest_src[b[:, 0]], axis=-1)
-    keep = len_src > 1e-9 * max(1.0, len_src.max())
-    scale = float(len_ours[keep].sum() / len_src[keep].sum())
-    pos = pos * scale
-    t_src = np.arange(bvh.num_frames) * bvh.frame_time
-    n_out = math.floor(t_src[-1] * fps + 1e-3) + 1 if bvh.num_frames > 1 else 1
-    t = np.minimum(np.arange(n_out) / fps, t_src[-1])
-    pos = _resample(t_src, t, pos) if bvh.num_frames > 1 else pos
-    head = None
-    if rmap.head >= 0:
-        Rh = A @ rot[:, rmap.head] @ A.T
-        head = Slerp(t_src, Rotation.from_matrix(Rh))(t).as_matrix() if bvh.num_frames > 1 else Rh
-    if align_heading:
-        yaw = _heading(pos, rmap)
-        c, s = math.cos(-yaw), math.sin(-yaw)
-        Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        pos = pos @ Rz.T
-        head = None if head is None else Rz @ head
-    if recenter:
-        pos[..., :2] -= pos[0].mean(0)[:2] - ours.mean(0)[:2]
-    unit = lambda v: v / np.linalg.norm(v, axis=-1, keepdims=True).clip(1e-12)
-    dirs = unit(pos[:, b[:, 1]] - pos[:, b[:, 0]])
-    rel = rmap.relative.numpy()
-    if rel.any():
-        src_rest = unit(rest_src[b[rel, 1]] - rest_src[b[rel, 0]])
-        our_rest = unit(ours[b[rel, 1]] - ours[b[rel, 0]])
-        dirs[:, rel] = _rotate_like(src_rest, dirs[:, rel], our_rest)
-    dirs[:, ~keep] = 0.0
-    f64 = lambda a: None if a is None else torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float64)
-    return Targets(f64(pos), f64(dirs), f64(head), f64(_source_lift(pos, rest_src * scale, rmap))), scale
-
-
-def _source_lift(pos: np.ndarray, rest: np.ndarray, rmap: ResolvedMap) -> np.ndarray:
-    """Height (T,) of the source's lowest foot joint (relative to its rest height) above its 5 % level."""
-    feet = [k for k, o in enumerate(rmap.ours.tolist()) if sk.JOINT_NAMES[o].startswith(("foot_", "ball_"))]
+def _source_lift(pos: np.ndarray, heights: np.ndarray, rmap: ResolvedMap) -> np.ndarray:
+    """Height (T,) of the source's lowest foot joint (relative to its rest height, heights (M,)) above its 5 % level."""
+    feet = _indices(rmap, "foot_", "ball_")
     if not feet:
         return np.zeros(pos.shape[0])
-    clearance = (pos[:, feet, 2] - (rest[feet, 2] - rest[feet, 2].min())).min(1)
+    clearance = (pos[:, feet, 2] - (heights[feet] - heights[feet].min())).min(1)
     return np.clip(clearance - np.percentile(clearance, 5), 0.0, None)
 
 
@@ -468,7 +450,9 @@ def _repair(prob: _Problem, q: torch.Tensor, cost: torch.Tensor, iterations: int
 class ImportResult(NamedTuple):
     """motion (Motion, T frames at fps); joint_error_m (T,) mean distance of position-mapped joints to
     the scaled source joints; direction_error_deg (T,) mean angle between matched bones;
-    scale (metres of actor per file unit); map_name; source_fps."""
+    scale (metres of actor per file unit); map_name; source_fps; dropped_frames (leading T-pose frames
+    removed); metres_per_unit and units of the file (detected or from the map; nan / "" unknown);
+    source_height_m (the source's head joint above its feet, metres)."""
 
     motion: Motion
     joint_error_m: torch.Tensor
@@ -476,17 +460,78 @@ class ImportResult(NamedTuple):
     scale: float
     map_name: str
     source_fps: float
+    dropped_frames: int = 0
+    metres_per_unit: float = math.nan
+    units: str = ""
+    source_height_m: float = math.nan
+
+
+def leading_tpose_frames(bvh: BvhData, rmap: ResolvedMap, tolerance_deg: float = 10.0) -> int:
+    """How many frames at the start of ``bvh`` hold a T-pose: both arms straight and along the
+    shoulder line (upper arm and forearm within ``tolerance_deg`` of it). 0 when the arms are unmapped.
+
+    Converters put such a frame first (the IClone-CMU-Mocap ``CC_Base`` files); one file there
+    (003_02) holds it for 25 frames while the legs already walk, so the count is not capped at 1.
+    """
+    names = [f"{p}_{s}" for s in "lr" for p in ("upperarm", "lowerarm", "hand")]
+    ours = rmap.ours.tolist()
+    if any(sk.JOINT_NAMES.index(n) not in ours for n in names):
+        return 0
+    idx = [int(rmap.source[ours.index(sk.JOINT_NAMES.index(n))]) for n in names]
+    cos_tol, count, step = math.cos(math.radians(tolerance_deg)), 0, 120
+    while count < bvh.num_frames:
+        p = forward_kinematics(bvh, bvh.motion[count:count + step])[0][:, idx]   # (t, 6, 3)
+        line = _unit(p[:, 0] - p[:, 3])                                           # right -> left shoulder
+        ok = np.ones(len(p), dtype=bool)
+        for k, sign in ((0, 1.0), (3, -1.0)):
+            for a in (k, k + 1):
+                ok &= (_unit(p[:, a + 1] - p[:, a]) * line).sum(-1) * sign > cos_tol
+        n = int(np.argmin(ok)) if not ok.all() else len(ok)
+        count += n
+        if n < len(ok):
+            break
+    return count
+
+
+def _drop_tpose(bvh: BvhData, rmap: ResolvedMap, drop: bool) -> tuple[BvhData, int]:
+    n = leading_tpose_frames(bvh, rmap) if drop else 0
+    if n >= bvh.num_frames:
+        log.warning("%s: every frame holds a T-pose; keeping them", bvh.path)
+        return bvh, 0
+    if n:
+        log.info("%s: dropped %d leading T-pose frame(s)", bvh.path, n)
+    return (BvhData(bvh.joints, bvh.motion[n:], bvh.frame_time, bvh.path) if n else bvh), n
+
+
+def _choose_map(bvh: BvhData, skeleton_map) -> tuple[SkeletonMap, ResolvedMap]:
+    smap = detect_map(bvh) if skeleton_map is None else as_skeleton_map(skeleton_map)
+    try:
+        rmap = resolve_map(smap, bvh)
+    except TorchtrackError:
+        missing, unused = describe_unmapped(bvh, smap)
+        raise TorchtrackError(f"{bvh.path or 'BVH'}: the skeleton map {smap.name!r} does not fit this rig: it "
+                              f"finds no joint for {', '.join(missing)}; joint names it could not map: {unused}") from None
+    missing, _ = describe_unmapped(bvh, smap)
+    if missing:
+        log.info("%s: map %s found no source joint for %s", bvh.path, smap.name, ", ".join(missing))
+    return smap, rmap
 
 
 def import_bvh(source: str | os.PathLike | BvhData, model, rest_vertices: torch.Tensor | None = None, *,
-               fps: float = 30.0, skeleton_map: SkeletonMap | str | None = None, up: str = "auto",
+               fps: float = 30.0, skeleton_map: SkeletonMap | str | os.PathLike | None = None, up: str = "auto",
                align_heading: bool = True, recenter: bool = True, ground: str = "frames",
-               iterations: int = 25, name: str = "") -> ImportResult:
+               iterations: int = 25, name: str = "", drop_tpose: bool | None = None,
+               size: str = "actor") -> ImportResult:
     """Retarget a BVH file (or parsed :class:`BvhData`) onto our body ``rest_vertices`` (P, 3)
     (default: the mean body) at ``fps``. Returns :class:`ImportResult`; poses within joint limits.
 
-    ``skeleton_map``: a :class:`SkeletonMap`, a name in :data:`SKELETON_MAPS` or None (detect);
-    ``up``: the file's up axis ("y", "z" or "auto"); ``ground``: see the module docstring.
+    ``skeleton_map``: a :class:`SkeletonMap`, a name in :data:`SKELETON_MAPS`, the path of a JSON map
+    (:func:`torchtrack.synth.skeleton_maps.load_skeleton_map`) or None (detect: :func:`detect_map`;
+    an unknown rig raises an error listing the joint names it could not map);
+    ``up``: the file's up axis ("y", "z" or "auto"); ``ground``: see the module docstring;
+    ``drop_tpose``: drop the leading T-pose frames (:func:`leading_tpose_frames`); None = the map's
+    ``leading_tpose`` (True for ``cc_base``); ``size``: "actor" scales the source to the body,
+    "source" keeps its size in metres (file units detected, cm -> 0.01 m).
     The joint error is measured after grounding, against source joints moved with the pelvis.
     The solve runs on the CPU (a CPU copy of a GPU model); the motion comes back on the CPU.
     """
@@ -494,12 +539,12 @@ def import_bvh(source: str | os.PathLike | BvhData, model, rest_vertices: torch.
     if model.template.device.type != "cpu":  # the solver's small tensors live on the CPU
         model = copy.deepcopy(model).to("cpu")
         rest_vertices = None if rest_vertices is None else rest_vertices.cpu()
-    smap = detect_map(bvh) if skeleton_map is None else (
-        SKELETON_MAPS[skeleton_map] if isinstance(skeleton_map, str) else skeleton_map)
-    rmap = resolve_map(smap, bvh)
+    smap, rmap = _choose_map(bvh, skeleton_map)
+    bvh, dropped = _drop_tpose(bvh, rmap, smap.leading_tpose if drop_tpose is None else drop_tpose)
     rest_v = (model.template if rest_vertices is None else rest_vertices).to(model.template)
     rest_joints = model.rest_joints(rest_v[None])[0]
-    targets, scale = build_targets(bvh, rmap, rest_joints, fps, up, align_heading, recenter)
+    built = build_targets(bvh, rmap, rest_joints, fps, up, align_heading, recenter, smap.metres_per_unit, size)
+    targets, scale = built.targets, built.scale
     q, _ = solve_poses(model, rest_v, rmap, targets, smap, iterations)
     q[:, 3] = torch.from_numpy(np.unwrap(q[:, 3].numpy()))
     poses = q.float()
@@ -520,9 +565,10 @@ def import_bvh(source: str | os.PathLike | BvhData, model, rest_vertices: torch.
     labels = (name or os.path.basename(getattr(bvh, "path", "") or "bvh"),) * len(poses)
     motion = Motion(poses.contiguous(), float(fps), labels, lift.float().contiguous(), "bvh", None,
                     name or os.path.splitext(os.path.basename(bvh.path or "bvh"))[0])
-    log.info("imported %s: %d frames, map %s, scale %.4f, joint error %.1f mm, direction error %.1f deg",
-             bvh.path, len(poses), smap.name, scale, 1000 * float(err.mean()), float(ang.mean()))
-    return ImportResult(motion, err, ang, scale, smap.name, bvh.fps)
+    log.info("imported %s: %d frames, map %s, units %s, scale %.4f, joint error %.1f mm, direction error %.1f deg",
+             bvh.path, len(poses), smap.name, built.units or "?", scale, 1000 * float(err.mean()), float(ang.mean()))
+    return ImportResult(motion, err, ang, scale, smap.name, bvh.fps, dropped, built.metres_per_unit, built.units,
+                        built.source_height_m)
 
 
 def _joint_error(joints, targets, rmap) -> torch.Tensor:
