@@ -173,10 +173,17 @@ def test_cli_track_writes_every_output(body_model, m1, small_db, camera, clip, t
         assert (out / name).is_file(), name
     assert sorted(p.name for p in (out / "meshes").iterdir()) == ["frame_000000.ply", "frame_000003.ply"]
     data = np.load(out / "tracking.npz", allow_pickle=False)
-    assert data["joints"].shape == (6, 51, 3)
+    assert data["joints"].shape == (6, 51, 3) and data["joints_camera"].shape == (6, 51, 3)
+    assert np.allclose(data["T_cam_from_world"], camera.T_cam_from_world.numpy())
+    truth_cam = camera.world_to_camera(clip.joints[5]).numpy()
+    assert np.abs(data["joints_camera"][5][EV] - truth_cam[EV]).max() < 0.15
+    header = (out / "joints.csv").read_text().splitlines()[0].split(",")
+    assert header[4:7] == ["pelvis_x", "pelvis_y", "pelvis_z"] or header[4].endswith("_x")
+    assert len(header) == 4 + 2 * 51 * 3 and header[4 + 51 * 3].startswith("cam_")
     assert np.abs(data["joints"][5][EV] - clip.joints[5][EV].numpy()).max() < 0.15
     assert len((out / "joints.csv").read_text().splitlines()) == 7
-    assert json.loads((out / "summary.json").read_text())["frames"] == 6
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == 6 and summary["camera_pose"]["source"] == "given"
     bad = parser.parse_args(["track", str(seq), "--actor", str(tmp_path / "missing.actor.npz"), "--db", str(db_path),
                              "--out", str(out)])
     with pytest.raises(TorchtrackError):

@@ -47,6 +47,21 @@ class Actor:
         """A held-out benchmark actor (ground-truth rest mesh, outside the shape span)."""
         return cls(name, model.actor_vertices(name), None, "benchmark", model.model_checksum)
 
+    @classmethod
+    def from_spec(cls, model, spec: str | os.PathLike) -> "Actor":
+        """An actor file (.actor.npz), a benchmark actor name (M1..F2) or "mean": what the CLI's
+        ``--actor`` and ``build-db ACTOR`` take."""
+        from ..errors import TorchtrackError
+
+        if str(spec) == "mean":
+            return cls.mean(model)
+        if str(spec) in getattr(model, "actor_names", ()) and not Path(spec).exists():
+            return cls.benchmark(model, str(spec))
+        if not Path(spec).exists():
+            raise TorchtrackError(f"actor file {spec} not found (or give a benchmark actor name: "
+                                  f"{', '.join(getattr(model, 'actor_names', ()))}, or 'mean')")
+        return cls.load(spec, model)
+
     def save(self, path: str | os.PathLike) -> Path:
         arrays = {"format_version": np.array(ACTOR_FORMAT_VERSION), "name": np.array(self.name),
                   "source": np.array(self.source), "model_checksum": np.array(self.model_checksum),

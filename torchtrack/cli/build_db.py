@@ -41,19 +41,9 @@ def add_parser(sub) -> None:
 
 
 def _actor(spec: str, model):
-    from pathlib import Path
-
     from ..body import Actor
-    from ..errors import TorchtrackError
 
-    if spec == "mean":
-        return Actor.mean(model)
-    if spec in getattr(model, "actor_names", ()) and not Path(spec).exists():
-        return Actor.benchmark(model, spec)
-    if not Path(spec).exists():
-        raise TorchtrackError(f"actor file {spec} not found (or give a benchmark actor name: "
-                              f"{', '.join(model.actor_names)}, or 'mean')")
-    return Actor.load(spec, model)
+    return Actor.from_spec(model, spec)
 
 
 def run(args) -> int:

@@ -32,7 +32,8 @@ def add_parser(subparsers) -> None:
                     "calibration pose, seen from the front and from the back.",
         epilog=EXAMPLE, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("inputs", nargs="+", metavar="FRAME",
-                   help="FRONT [BACK ...]: sequence folders, .npy/.npz stacks, raw frames or raw-frame folders")
+                   help="FRONT [BACK ...]: sequence folders, .npy/.npz stacks, 16-bit depth PNGs, raw frames or "
+                        "raw-frame folders")
     p.add_argument("--out", required=True, type=Path, help="output folder")
     p.add_argument("--name", default="actor", help="actor name (file names too); default: actor")
     p.add_argument("--views", nargs="+", default=None,
@@ -77,6 +78,8 @@ def _camera(args):
 
 def load_frame(path: Path, camera, index: int = 0, depth_scale: float = 0.001):
     """(depth (H, W) metres, camera) of frame ``index`` of one input (see the module doc)."""
+    import torch
+
     from ..errors import DataFileError
     from ..sensor.depth_io import load_depth_array, open_sequence, read_raw_depth
 
@@ -101,7 +104,35 @@ def load_frame(path: Path, camera, index: int = 0, depth_scale: float = 0.001):
     if path.is_dir():
         seq = open_sequence(path, camera, depth_scale=depth_scale)
         return seq[index].depth, camera
+    if path.suffix.lower() == ".png":
+        from ..sensor.depth_io import read_depth_png
+
+        if index != 0:
+            raise TorchtrackError(f"{path}: a PNG holds one frame, --frame {index} is out of range")
+        return torch.from_numpy(read_depth_png(path, depth_scale, shape=camera.shape)), camera
     return read_raw_depth(path, camera.width, camera.height, depth_scale), camera
+
+
+def with_camera_pose(frames: list, cams: list):
+    """Cameras with extrinsics for the fit, and the camera pose used (None when every input came
+    with extrinsics). Inputs of one camera without extrinsics share one estimate from all their
+    frames (:func:`torchtrack.sensor.camera_pose.estimate_camera_pose`, the same as ``track``
+    makes); a camera without a floor in view stays without extrinsics (the fit then assumes a
+    level camera and no floor)."""
+    import torch
+
+    from ..sensor.camera_pose import estimate_camera_pose
+
+    todo = [i for i, c in enumerate(cams) if not c.has_extrinsics]
+    if not todo:
+        return cams, None
+    if any(cams[i] != cams[todo[0]] for i in todo):
+        raise TorchtrackError("inputs without extrinsics must share one camera (give one --camera)")
+    pose = estimate_camera_pose(torch.stack([torch.as_tensor(frames[i]) for i in todo]), cams[todo[0]])
+    log.info("camera pose from the depth: %s (%s)", pose.source, pose.note)
+    if pose.floor_known:
+        cams = [pose.apply(c) if i in todo else c for i, c in enumerate(cams)]
+    return cams, pose
 
 
 def _views(args, n: int) -> list:
@@ -128,12 +159,14 @@ def run(args) -> int:
         cams.append(cam)
         log.info("loaded %s: %dx%d, %d pixels with depth", path, depth.shape[1], depth.shape[0],
                  int((depth > 0).sum()))
+    cams, camera_pose = with_camera_pose(frames, cams)
     model = BodyModel.load(args.model, num_components=args.components)
     config = FitConfig(num_components=model.num_components, threads=args.threads)
     result = fit_shape(frames, cams, _views(args, len(frames)), model=model, config=config, progress=True)
     files = write_report(args.out, result, model, args.name,
                          extra={"inputs": [str(p) for p in args.inputs], "frame": args.frame,
-                                "total_time_s": time.perf_counter() - t0})
+                                "total_time_s": time.perf_counter() - t0,
+                                "camera_pose": None if camera_pose is None else camera_pose.to_dict()})
     print(f"{args.name}: residual mean {result.residual_mean_mm:.1f} mm, median {result.residual_median_mm:.1f} mm, "
           f"97% {result.residual_p97_mm:.1f} mm; {result.rounds} ICP rounds, {result.fit_time_s:.1f} s"
           f"{'' if result.converged else ' (not converged)'}")

@@ -3,15 +3,19 @@
 Writes into ``--out``:
 
 * ``tracking.npz`` (pickle-free, checksummed): pose (T, 31), joints (T, 51, 3) world
-  metres, confidence (T,), lost (T,), score (T,) metres, timestamps (T,) seconds,
-  source (T,) strings, and the mean per-stage times;
-* ``joints.csv`` (frame, time, confidence, lost, then x/y/z of the 51 joints in metres)
+  metres, joints_camera (T, 51, 3) metres in the depth camera's frame (OpenCV axes),
+  T_cam_from_world (4, 4) in use at the end and T_cam_from_world_per_frame (T, 4, 4)
+  (given, or estimated from the depth when camera.json has none), confidence (T,),
+  lost (T,), score (T,) metres, timestamps (T,) seconds, source (T,) strings;
+* ``joints.csv`` (frame, time, confidence, lost, then x/y/z of the 51 joints in metres,
+  world, then the same in the camera frame with a ``cam_`` prefix)
   and ``poses.csv`` (frame, time, the 31 DoF by name);
 * ``motion.bvh``: the tracked poses on the tracked body (synth BVH writer);
 * ``meshes/frame_NNNNNN.ply`` every ``--mesh-every`` frames (0 = none);
 * ``overlay.png``: a strip of frames, depth with the projected skeleton (``--video``
   adds ``overlay.mp4`` of every frame);
-* ``summary.json``: frame count, speed, confidence, lost frames, stage times, settings.
+* ``summary.json``: frame count, speed, confidence, lost frames, stage times, the camera
+  pose used and where it came from (``given``, ``floor`` or ``level-fallback``).
 """
 
 from __future__ import annotations
@@ -45,7 +49,11 @@ def add_parser(sub) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("sequence", help="sequence folder (camera.json + depth/*.png), or an .npy/.npz stack with "
                                     "a camera.json beside it")
-    p.add_argument("--actor", help="actor file (.actor.npz) from `torchtrack calibrate` (not needed for --tracker baseline)")
+    p.add_argument("--actor", help="actor file (.actor.npz) from `torchtrack calibrate`, a benchmark actor name "
+                                   "(M1..F2) or 'mean' (not needed for --tracker baseline)")
+    p.add_argument("--camera", help="camera.json with the intrinsics of a raw-frame folder, .npy/.npz stack or PNG "
+                                    "(default: camera.json beside the input); without extrinsics the camera pose "
+                                    "is estimated from the depth")
     p.add_argument("--db", required=True, help="pose database (.npz) built for the actor (for the baseline: for "
                                                "the mean body)")
     p.add_argument("--out", required=True, help="output folder")
@@ -66,11 +74,14 @@ def _load_inputs(args):
     from ..sensor.depth_io import open_sequence
     from ..track.database import PoseDatabase
 
-    seq = open_sequence(args.sequence)
+    from ..sensor.camera import PinholeCamera
+
+    camera = PinholeCamera.load_json(args.camera) if getattr(args, "camera", None) else None
+    seq = open_sequence(args.sequence, camera)
     if len(seq) == 0:
         raise TorchtrackError(f"{args.sequence}: the sequence has no frames")
     if not seq.camera.has_extrinsics:
-        log.warning("%s: camera.json has no extrinsics (T_cam_from_world); assuming a level camera", args.sequence)
+        log.info("%s: camera.json has no extrinsics; the camera pose is estimated from the depth", args.sequence)
     model = BodyModel.load()
     if args.tracker == "baseline":
         actor = Actor.mean(model)
@@ -78,8 +89,9 @@ def _load_inputs(args):
             log.info("the baseline tracks with the mean body; --actor is ignored")
     else:
         if not args.actor:
-            raise TorchtrackError("--actor is required (an .actor.npz from `torchtrack fit`)")
-        actor = Actor.load(args.actor, model)
+            raise TorchtrackError("--actor is required (an .actor.npz from `torchtrack calibrate`, a benchmark "
+                                  "actor name or 'mean')")
+        actor = Actor.from_spec(model, args.actor)
     db = PoseDatabase.load(args.db, model, actor) if args.tracker != "local_only" else None
     return seq, model, actor, db
 
@@ -115,14 +127,16 @@ def _px(uv: np.ndarray) -> tuple[int, int]:
     return int(np.rint(uv[0])), int(np.rint(uv[1]))
 
 
-def _write_tables(out: Path, frames, times, poses, joints, conf, lost) -> None:
+def _write_tables(out: Path, frames, times, poses, joints, joints_camera, conf, lost) -> None:
+    """joints.csv: world x/y/z of the 51 joints, then the same in the camera frame (``cam_`` prefix)."""
     from ..body import skeleton as sk
     from ..io_utils import atomic_write_text
 
     jcols = [f"{n}_{c}" for n in sk.JOINT_NAMES for c in "xyz"]
+    jcols += [f"cam_{c}" for c in jcols]
     head = "frame,time_s,confidence,lost,"
-    rows = [f"{f},{t:.6f},{c:.4f},{int(lo)}," + ",".join(f"{v:.5f}" for v in j.reshape(-1))
-            for f, t, c, lo, j in zip(frames, times, conf, lost, joints)]
+    rows = [f"{f},{t:.6f},{c:.4f},{int(lo)}," + ",".join(f"{v:.5f}" for v in np.concatenate([j.reshape(-1), jc.reshape(-1)]))
+            for f, t, c, lo, j, jc in zip(frames, times, conf, lost, joints, joints_camera)]
     atomic_write_text(out / "joints.csv", head + ",".join(jcols) + "\n" + "\n".join(rows) + "\n")
     rows = [f"{f},{t:.6f}," + ",".join(f"{v:.6f}" for v in q) for f, t, q in zip(frames, times, poses)]
     atomic_write_text(out / "poses.csv", "frame,time_s," + ",".join(sk.DOF_NAMES) + "\n" + "\n".join(rows) + "\n")
@@ -146,7 +160,7 @@ def run(args) -> int:
     body = tracker.actor
     strip_at = set(np.linspace(0, len(index) - 1, min(args.overlay_frames, len(index))).round().astype(int).tolist())
     strip, video = [], None
-    rec = {k: [] for k in ("pose", "joints", "confidence", "lost", "score", "source", "time")}
+    rec = {k: [] for k in ("pose", "joints", "joints_camera", "T", "confidence", "lost", "score", "source", "time")}
     stage_sum: dict[str, float] = {}
     from tqdm.auto import tqdm
 
@@ -156,7 +170,8 @@ def run(args) -> int:
         for n, i in enumerate(bar):
             frame = seq[i]
             r = tracker.step(frame.depth)
-            for k, v in (("pose", r.pose), ("joints", r.joints), ("confidence", r.confidence), ("lost", r.lost),
+            for k, v in (("pose", r.pose), ("joints", r.joints), ("joints_camera", r.joints_camera),
+                         ("T", r.T_cam_from_world), ("confidence", r.confidence), ("lost", r.lost),
                          ("score", r.score), ("source", r.source), ("time", frame.timestamp)):
                 rec[k].append(v)
             for k, v in r.timings.__dict__.items():
@@ -164,7 +179,7 @@ def run(args) -> int:
             if args.mesh_every and n % args.mesh_every == 0 and r.vertices is not None:
                 write_ply(out / "meshes" / f"frame_{i:06d}.ply", r.vertices, model.faces)
             if n in strip_at or args.video:
-                img = overlay_image(frame.depth, r.joints, seq.camera, r.lost)
+                img = overlay_image(frame.depth, r.joints, seq.camera.with_extrinsics(r.T_cam_from_world), r.lost)
                 if n in strip_at:
                     strip.append(img)
                 if args.video:
@@ -178,20 +193,26 @@ def run(args) -> int:
     wall = time.perf_counter() - t0
     poses = torch.stack(rec["pose"]).float()
     joints = torch.stack(rec["joints"]).float()
+    joints_camera = torch.stack(rec["joints_camera"]).float()
+    T_frames = torch.stack(rec["T"]).double()
+    camera_pose = tracker.camera_pose
     conf = np.asarray(rec["confidence"], np.float32)
     lost = np.asarray(rec["lost"], bool)
     times = np.asarray(rec["time"], np.float64)
     save_npz_checked(out / "tracking.npz", {
-        "pose": poses.numpy(), "joints": joints.numpy(), "confidence": conf, "lost": lost,
+        "pose": poses.numpy(), "joints": joints.numpy(), "joints_camera": joints_camera.numpy(),
+        "T_cam_from_world": T_frames[-1].numpy(), "T_cam_from_world_per_frame": T_frames.numpy(),
+        "confidence": conf, "lost": lost,
         "score": np.asarray(rec["score"], np.float32), "timestamps": times, "frames": np.asarray(index),
         "source": np.asarray(rec["source"], dtype=str)})
-    _write_tables(out, index, times, poses.numpy(), joints.numpy(), conf, lost)
+    _write_tables(out, index, times, poses.numpy(), joints.numpy(), joints_camera.numpy(), conf, lost)
     fps = 1.0 / max(float(np.median(np.diff(times))), 1e-3) if len(times) > 1 else 30.0
     write_bvh(out / "motion.bvh", model, poses, fps=fps, rest_vertices=body.rest_vertices)
     write_png(out / "overlay.png", np.concatenate(strip, axis=1))
     summary = {"sequence": str(args.sequence), "tracker": args.tracker, "actor": body.name, "frames": len(index),
                "wall_s": wall, "fps": len(index) / wall, "mean_confidence": float(conf.mean()),
-               "lost_frames": int(lost.sum()),
+               "lost_frames": int(lost.sum()), "camera_pose": camera_pose.to_dict(),
+               "camera_pose_changes": int((T_frames[1:] != T_frames[:-1]).any(-1).any(-1).sum()),
                "mean_stage_ms": {k: v / len(index) for k, v in stage_sum.items()}}
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     print(f"tracked {len(index)} frames at {summary['fps']:.1f} fps (mean confidence {summary['mean_confidence']:.2f}, "

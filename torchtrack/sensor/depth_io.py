@@ -364,9 +364,10 @@ class RawSequence(DepthSequence):
 
 
 def open_sequence(path: str | Path, camera: PinholeCamera | None = None, **kwargs) -> DepthSequence:
-    """Open a sequence folder (camera.json inside), an .npy/.npz stack or a folder of raw frames.
+    """Open a sequence folder (camera.json inside), an .npy/.npz stack, a single 16-bit depth PNG
+    (one frame) or a folder of raw frames.
 
-    Stacks and raw frames carry no intrinsics: pass ``camera`` (or put a camera.json beside them).
+    Stacks, PNGs and raw frames carry no intrinsics: pass ``camera`` (or put a camera.json beside them).
     """
     path = Path(path)
     if path.is_dir() and (path / "camera.json").exists():
@@ -380,9 +381,14 @@ def open_sequence(path: str | Path, camera: PinholeCamera | None = None, **kwarg
     if path.suffix in (".npy", ".npz"):
         return ArraySequence(load_depth_array(path, kwargs.pop("depth_scale", None)), camera,
                              source=path, **kwargs)
+    if path.suffix.lower() == ".png" and path.is_file():
+        scale = kwargs.pop("depth_scale", None)
+        depth = read_depth_png(path, 0.001 if scale is None else scale, shape=camera.shape)
+        return ArraySequence(torch.from_numpy(depth)[None], camera, source=path, **kwargs)
     if path.is_dir():
         return RawSequence.from_folder(path, camera, **kwargs)
-    raise DataFileError(path, "not a sequence folder, an .npy/.npz stack or a folder of raw frames")
+    raise DataFileError(path, "not a sequence folder, an .npy/.npz stack, a 16-bit depth PNG or a folder of "
+                              "raw frames")
 
 
 # --------------------------------------------------------------------------- writing

@@ -52,7 +52,7 @@ import torch
 
 from ..errors import TorchtrackError
 from ..fit.correspondences import CloudIndex
-from ..sensor.camera import PinholeCamera, look_at
+from ..sensor.camera import PinholeCamera
 from .geodesic import geodesic_extrema, label_extrema
 from .local_opt import (
     Observation,
@@ -79,7 +79,6 @@ __all__ = [
     "score_hypotheses",
     "segment_frame",
     "select_best",
-    "tracking_camera",
 ]
 
 
@@ -204,14 +203,6 @@ def select_best(scores: torch.Tensor, stream: torch.Tensor, is_local: torch.Tens
 
 
 # ------------------------------------------------------------------ observation
-def tracking_camera(camera: PinholeCamera) -> PinholeCamera:
-    """``camera``, or a level camera at the origin looking along +Y when it has no extrinsics."""
-    if camera.has_extrinsics:
-        return camera
-    log.warning("camera has no extrinsics; assuming a level camera at the origin looking along +Y")
-    return camera.with_extrinsics(look_at((0.0, 0.0, 0.0), (0.0, 1.0, 0.0)))
-
-
 def decimate(depth: torch.Tensor, camera: PinholeCamera, width: int | None):
     """Depth (H, W) and camera at a processing width (integer stride, nearest pixel)."""
     if width is None or camera.width <= width:

@@ -50,6 +50,7 @@ Shapes: B streams, H x W depth, J = 51 joints, P vertices, k hypotheses.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -63,6 +64,7 @@ from ..body import skeleton as sk
 from ..errors import TorchtrackError
 from ..runtime import torch_threads
 from ..sensor.camera import PinholeCamera
+from ..sensor.camera_pose import CameraPose, CameraPoseConfig, camera_pose_of, estimate_camera_pose, up_in_camera
 from . import fusion as fu
 from . import local_opt as lo
 from .features import camera_yaw, effector_joint_points, side_swap_permutations
@@ -107,6 +109,8 @@ class _Stream:
     calibrated: bool = True
     score_level: float | None = None  # running level of the final score while tracked (metres)
     since_lookup: int = 0
+    intrinsics: PinholeCamera | None = None  # the camera as given
+    camera_pose: CameraPose | None = None  # None until estimated from the depth
 
 
 class BatchTracker:
@@ -140,14 +144,17 @@ class BatchTracker:
     def _new_stream(self, actor: Actor, database, camera: PinholeCamera) -> _Stream:
         body = self._model_actor(actor)
         if camera is None:
-            raise TorchtrackError("the tracker needs a camera (intrinsics and extrinsics)")
+            raise TorchtrackError("the tracker needs a camera (intrinsics; extrinsics are estimated from the "
+                                  "depth when missing)")
         if self.config.mode != "local":
             _check_database(database, body)
         rest = body.rest_vertices.to(self.model.template)
         gen = torch.Generator().manual_seed(int(self.config.seed))
         dt = self.model.template.dtype
-        return _Stream(body, database, fu.tracking_camera(camera), lo.body_template(self.model, rest, self.ids), rest,
-                       lo.SpaceMap.identity(dt), gen, filter=OneEuroFilter(self.config.smoothing))
+        pose = camera_pose_of(camera) if camera.has_extrinsics else None
+        return _Stream(body, database, camera, lo.body_template(self.model, rest, self.ids), rest,
+                       lo.SpaceMap.identity(dt), gen, filter=OneEuroFilter(self.config.smoothing),
+                       intrinsics=camera, camera_pose=pose)
 
     def reset(self, stream: int | None = None, actor: Actor | None = None, camera: PinholeCamera | None = None,
               database=None) -> None:
@@ -160,11 +167,16 @@ class BatchTracker:
             if actor is not None and database is None and self.config.mode != "local":
                 _check_database(new_db, self._model_actor(actor))
             self.streams[b] = self._new_stream(actor if actor is not None else s.actor, new_db,
-                                               camera if camera is not None else s.camera)
+                                               camera if camera is not None else s.intrinsics)
 
     @property
     def num_streams(self) -> int:
         return len(self.streams)
+
+    @property
+    def camera_poses(self) -> list[CameraPose | None]:
+        """Each stream's camera pose in use (None until estimated from its first frame)."""
+        return [s.camera_pose for s in self.streams]
 
     @property
     def actors(self) -> list[Actor]:
@@ -209,17 +221,41 @@ class BatchTracker:
         lap("refine")
         return self._outputs(run, obs, final, t, lap, t_start)
 
+    def _update_camera(self, s: _Stream, depth: torch.Tensor) -> None:
+        """Estimate the camera pose from the depth when none is known yet (again while nobody and
+        no floor was seen), and check it every ``camera_check_every`` frames (a bumped camera)."""
+        c = self.config
+        stature = float(s.rest_vertices[:, 2].max() - s.rest_vertices[:, 2].min())
+        if s.camera_pose is None or (s.camera_pose.frames == 0 and s.camera_pose.source != "given"):
+            self._set_camera(s, estimate_camera_pose(depth, s.intrinsics, stature=stature))
+            return
+        if s.camera_pose.source == "given" or c.camera_check_every <= 0 or s.frame % c.camera_check_every:
+            return
+        quick = estimate_camera_pose(depth, s.intrinsics, stature=stature,
+                                     config=CameraPoseConfig(process_width=c.camera_check_width))
+        if quick.source == "floor" and _camera_moved(quick, s.camera_pose, c.camera_change_deg, c.camera_change_m):
+            new = estimate_camera_pose(depth, s.intrinsics, stature=stature)
+            if new.source == "floor":
+                log.info("camera pose changed (%s): %s", new.note, new.to_dict())
+                self._set_camera(s, new)
+
+    def _set_camera(self, s: _Stream, pose: CameraPose) -> None:
+        s.camera_pose, s.camera = pose, pose.apply(s.intrinsics)
+        s.gate, s.bbox, s.centre, s.pose, s.before, s.bad, s.score_level = None, None, None, None, None, 0, None
+        s.filter.reset()
+
     def _segment(self, s: _Stream, depth: torch.Tensor):
-        cam0 = s.camera
-        if tuple(depth.shape) != cam0.shape:
-            raise TorchtrackError(f"depth frame is {tuple(depth.shape)} (H, W), the camera {cam0.shape}")
-        d, cam = fu.decimate(depth, cam0, self.config.process_width)
+        if tuple(depth.shape) != s.intrinsics.shape:
+            raise TorchtrackError(f"depth frame is {tuple(depth.shape)} (H, W), the camera {s.intrinsics.shape}")
+        self._update_camera(s, depth)
+        d, cam = fu.decimate(depth, s.camera, self.config.process_width)
         tracking = s.pose is not None
         c = self.config
+        kw = c.segment_kwargs if s.camera_pose.floor_known else {"floor": "ransac", **c.segment_kwargs}
         mask, planes, _ = fu.segment_frame(d, cam, s.gate if tracking else None, s.centre if tracking else None,
                                            s.bbox, min_points=c.min_points, gate_radius=c.gate_radius,
                                            roi_margin=c.roi_margin, min_component=c.min_component,
-                                           segment_kwargs=c.segment_kwargs)
+                                           segment_kwargs=kw)
         if s.gate is None or s.gate.planes != planes:
             s.gate = fu.SceneGate(cam, planes)
         if mask is None:
@@ -486,11 +522,22 @@ class BatchTracker:
             pose_w, joints, v = s.held.pose, s.held.joints, None
         res = TrackResult(s.frame, pose_w.detach(), joints.detach(), None if v is None else v.detach(), conf, lost,
                           score, source if tracked else "lost", 0 if ob is None else int(ob.points.shape[0]),
-                          StageTimings())
+                          StageTimings(), s.camera.T_cam_from_world, s.camera_pose.source)
         if tracked:
             s.held = res
         s.frame += 1
         return res
+
+
+def _camera_moved(a: CameraPose, b: CameraPose, max_deg: float, max_m: float) -> bool:
+    """Whether two camera poses disagree on the floor: the angle between their world up
+    directions (camera frame) above ``max_deg`` or their heights apart by more than ``max_m``;
+    a floor found where there was none counts as a change."""
+    if not b.floor_known:
+        return True
+    ua, ub = up_in_camera(a.T_cam_from_world), up_in_camera(b.T_cam_from_world)
+    angle = math.degrees(math.acos(max(-1.0, min(1.0, float(ua @ ub)))))
+    return angle > max_deg or abs(a.height - b.height) > max_m
 
 
 def _merge_rows(state: lo.GNState, extra: lo.GNState, rows: torch.Tensor, keep_jacobian: bool = False) -> lo.GNState:
@@ -538,6 +585,11 @@ class Tracker:
     def actor(self) -> Actor:
         """The body the tracker poses (the mean body for the baseline)."""
         return self.batch.streams[0].actor
+
+    @property
+    def camera_pose(self) -> CameraPose | None:
+        """The camera pose in use: given, or estimated from the depth (None before the first frame)."""
+        return self.batch.streams[0].camera_pose
 
     def step(self, depth: torch.Tensor) -> TrackResult:
         return self.batch.step([depth])[0]

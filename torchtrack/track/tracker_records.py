@@ -55,6 +55,16 @@ class TrackerConfig:
     fusion: fu.FusionConfig = field(default_factory=fu.FusionConfig)
     smoothing: OneEuroConfig = field(default_factory=OneEuroConfig)
     segment_kwargs: dict = field(default_factory=dict)
+    #: a camera without extrinsics gets its pose from the depth
+    #: (:func:`torchtrack.sensor.camera_pose.estimate_camera_pose`) on the first frame with
+    #: somebody or a floor in view; every ``camera_check_every`` frames (0: never) the floor is
+    #: searched again at ``camera_check_width`` pixels, and a floor that differs by more than
+    #: ``camera_change_deg`` or ``camera_change_m`` from the pose in use (a bumped camera, or a
+    #: floor that came into view) replaces it and restarts the track
+    camera_check_every: int = 30
+    camera_check_width: int = 160
+    camera_change_deg: float = 3.0
+    camera_change_m: float = 0.08
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -79,7 +89,9 @@ class StageTimings:
 class TrackResult:
     """One stream's frame: pose (31,) world; joints (J, 3) world; vertices (P, 3) world or None;
     confidence in [0, 1]; lost; score (metres, the fused symmetric distance; nan when lost);
-    source ("local", "database", "init", "lost"); num_points in the segmented cloud; timings."""
+    source ("local", "database", "init", "lost"); num_points in the segmented cloud; timings;
+    T_cam_from_world (4, 4) float64, the extrinsics in use (given or estimated from the depth);
+    camera_source: "given", "floor" or "level-fallback" (see :mod:`torchtrack.sensor.camera_pose`)."""
 
     frame: int
     pose: torch.Tensor
@@ -91,3 +103,14 @@ class TrackResult:
     source: str
     num_points: int
     timings: StageTimings
+    T_cam_from_world: torch.Tensor | None = None
+    camera_source: str = ""
+
+    @property
+    def joints_camera(self) -> torch.Tensor:
+        """joints (J, 3) in the depth camera's frame (OpenCV axes, metres), as depth-camera SDKs
+        report them."""
+        if self.T_cam_from_world is None:
+            raise TorchtrackError("this result carries no camera pose")
+        T = self.T_cam_from_world.to(self.joints)
+        return self.joints @ T[:3, :3].T + T[:3, 3]
