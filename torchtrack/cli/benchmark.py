@@ -33,6 +33,12 @@ def add_parser(sub) -> None:
     p.add_argument("--seconds", type=float, default=None, help="clip length in seconds (default 20; quick 2)")
     p.add_argument("--camera", "--preset", dest="preset", default=None,
                    help="camera preset (default kinect_v1 640x480; quick kinect_v1_320)")
+    p.add_argument("--view", default=None,
+                   help="camera placement: level (default), pitch-15, pitch-30, roll5, h0.6, h1.8 "
+                        "(height, pitch and roll in torchtrack.evaluate.benchmark.CAMERA_VIEWS)")
+    p.add_argument("--camera-unknown", action="store_true",
+                   help="withhold the extrinsics from the trackers (they estimate the camera pose from the "
+                        "depth); results are compared through each frame's reported T_cam_from_world")
     p.add_argument("--surface-every", type=int, default=None,
                    help="evaluate the surface error on every n-th frame (default 10)")
     p.add_argument("--seed", type=int, default=None, help="motion and noise seed (default 0)")
@@ -55,7 +61,9 @@ def run(args) -> int:
         torch.set_num_threads(args.threads)
     cfg = BenchmarkConfig.quick() if args.quick else BenchmarkConfig()
     extra = {k: v for k, v in (("preset", args.preset), ("surface_every", args.surface_every),
-                               ("seed", args.seed)) if v is not None}
+                               ("seed", args.seed), ("view", getattr(args, "view", None))) if v is not None}
+    if getattr(args, "camera_unknown", False):
+        extra["camera_known"] = False
     cfg = dataclasses.replace(cfg, **extra)
     factories = tracker_factories(args.trackers, quick=args.quick, device=args.device)
     bench = run_benchmark(factories, actors=args.actors, difficulties=args.difficulties, seconds=args.seconds,

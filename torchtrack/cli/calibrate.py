@@ -113,28 +113,6 @@ def load_frame(path: Path, camera, index: int = 0, depth_scale: float = 0.001):
     return read_raw_depth(path, camera.width, camera.height, depth_scale), camera
 
 
-def with_camera_pose(frames: list, cams: list):
-    """Cameras with extrinsics for the fit, and the camera pose used (None when every input came
-    with extrinsics). Inputs of one camera without extrinsics share one estimate from all their
-    frames (:func:`torchtrack.sensor.camera_pose.estimate_camera_pose`, the same as ``track``
-    makes); a camera without a floor in view stays without extrinsics (the fit then assumes a
-    level camera and no floor)."""
-    import torch
-
-    from ..sensor.camera_pose import estimate_camera_pose
-
-    todo = [i for i, c in enumerate(cams) if not c.has_extrinsics]
-    if not todo:
-        return cams, None
-    if any(cams[i] != cams[todo[0]] for i in todo):
-        raise TorchtrackError("inputs without extrinsics must share one camera (give one --camera)")
-    pose = estimate_camera_pose(torch.stack([torch.as_tensor(frames[i]) for i in todo]), cams[todo[0]])
-    log.info("camera pose from the depth: %s (%s)", pose.source, pose.note)
-    if pose.floor_known:
-        cams = [pose.apply(c) if i in todo else c for i, c in enumerate(cams)]
-    return cams, pose
-
-
 def _views(args, n: int) -> list:
     views = args.views or (["front", "back"] + ["guess"] * max(0, n - 2))[:n]
     if len(views) != n:
@@ -159,7 +137,11 @@ def run(args) -> int:
         cams.append(cam)
         log.info("loaded %s: %dx%d, %d pixels with depth", path, depth.shape[1], depth.shape[0],
                  int((depth > 0).sum()))
-    cams, camera_pose = with_camera_pose(frames, cams)
+    from ..sensor.camera_pose import cameras_with_pose
+
+    cams, camera_pose = cameras_with_pose(frames, cams)
+    if camera_pose is not None:
+        log.info("camera pose from the depth: %s (%s)", camera_pose.source, camera_pose.note)
     model = BodyModel.load(args.model, num_components=args.components)
     config = FitConfig(num_components=model.num_components, threads=args.threads)
     result = fit_shape(frames, cams, _views(args, len(frames)), model=model, config=config, progress=True)

@@ -74,6 +74,7 @@ from ..sensor.camera import (
     camera_preset,
     look_at,
 )
+from ..sensor.camera_pose import camera_from_angles
 from ..sensor.noise import KinectV1Noise
 from ..sensor.scene import LABEL_BODY, default_room, render_planes, render_scene
 from ..synth.motions import Motion, generate_motion, ground_poses, take_seed
@@ -105,6 +106,20 @@ TRACKERS: dict[str, str] = {
 }
 
 
+#: Camera placements of the benchmark, name -> (height m, pitch deg, roll deg); the camera stands
+#: 2.6 m in front of the actor's start position, heading along +Y. "level" is the paper-style
+#: camera (1 m high, looking horizontally); the tilted views aim near the body centre (0.9 m
+#: high at 2.6 m), the heights span a table-top to a wall-mounted sensor.
+CAMERA_VIEWS: dict[str, tuple[float, float, float]] = {
+    "level": (1.0, 0.0, 0.0),
+    "pitch-15": (1.6, -15.0, 0.0),
+    "pitch-30": (2.4, -30.0, 0.0),
+    "roll5": (1.0, 0.0, 5.0),
+    "h0.6": (0.6, 6.6, 0.0),
+    "h1.8": (1.8, -19.1, 0.0),
+}
+
+
 # ------------------------------------------------------------------------ interface
 @runtime_checkable
 class TrackResult(Protocol):
@@ -124,11 +139,13 @@ class Tracker(Protocol):
 
 
 class FrameResult(NamedTuple):
-    """A ready-made :class:`TrackResult`: pose (31,), joints (51, 3), vertices (P, 3) or None."""
+    """A ready-made :class:`TrackResult`: pose (31,), joints (51, 3), vertices (P, 3) or None, and
+    the T_cam_from_world (4, 4) its world frame refers to (needed with the camera unknown)."""
 
     pose: torch.Tensor
     joints: torch.Tensor
     vertices: torch.Tensor | None = None
+    T_cam_from_world: torch.Tensor | None = None
 
 
 class GroundTruth(NamedTuple):
@@ -192,6 +209,11 @@ class BenchmarkConfig:
     quantile: float = DEFAULT_QUANTILE
     wall_y: float = 1.0
     image_clips: int = 4
+    #: camera placement, a key of :data:`CAMERA_VIEWS`
+    view: str = "level"
+    #: False: trackers are reset with the camera's intrinsics only (extrinsics withheld) and
+    #: their outputs are compared in the camera frame (``T_cam_from_world`` of each result)
+    camera_known: bool = True
 
     @classmethod
     def quick(cls, **overrides) -> BenchmarkConfig:
@@ -208,10 +230,27 @@ class BenchmarkConfig:
                 raise TorchtrackError(f"unknown difficulty {d!r}; choose from {', '.join(DIFFICULTIES)}")
         if not self.seconds > 0 or not self.fps > 0 or self.surface_every < 1:
             raise TorchtrackError("seconds and fps must be positive and surface_every >= 1")
+        if self.view not in CAMERA_VIEWS:
+            raise TorchtrackError(f"unknown camera view {self.view!r}; choose from {', '.join(CAMERA_VIEWS)}")
         self.camera()  # unknown presets fail here, with the list of known ones
 
     def camera(self) -> PinholeCamera:
-        return camera_preset(self.preset, look_at(BENCHMARK_EYE, BENCHMARK_TARGET))
+        """The clip camera with its true extrinsics (what the renderer and the metrics use)."""
+        if self.view == "level":  # the historical placement, bit for bit (cached clips stay valid)
+            return camera_preset(self.preset, look_at(BENCHMARK_EYE, BENCHMARK_TARGET))
+        h, pitch, roll = CAMERA_VIEWS[self.view]
+        T = camera_from_angles(h, np.radians(pitch), np.radians(roll), position_xy=BENCHMARK_EYE[:2])
+        return camera_preset(self.preset, T)
+
+    def tracker_camera(self) -> PinholeCamera:
+        """The camera handed to trackers: intrinsics only when ``camera_known`` is False."""
+        cam = self.camera()
+        return cam if self.camera_known else cam.with_extrinsics(np.eye(4))
+
+    @property
+    def condition(self) -> str:
+        """A label of the camera condition, e.g. "level, camera known"."""
+        return f"{self.view}, camera {'known' if self.camera_known else 'unknown'}"
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -366,6 +405,7 @@ class ClipResult:
     fps: float
     setup_time_s: float
     eval_time_s: float
+    lost_frames: int = 0
 
 
 def _frame_points(clip: ClipData, t: int, camera: PinholeCamera) -> torch.Tensor:
@@ -379,10 +419,31 @@ def _tracker_body(tracker, actor: Actor) -> Actor:
     return body if isinstance(body, Actor) else actor
 
 
-def _as_result(r, t: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+def _true_world(r, t: int, camera: PinholeCamera):
+    """Rigid transform (4, 4) float64 from a result's own world frame into the clip's true one,
+    through the camera frame: T_world_from_cam (true) @ T_cam_from_world (the tracker's)."""
+    T = getattr(r, "T_cam_from_world", None)
+    if T is None:
+        raise TorchtrackError(f"frame {t}: the tracker reports no T_cam_from_world, so it cannot be "
+                              "evaluated with the camera unknown")
+    return camera.T_world_from_cam @ torch.as_tensor(T, dtype=torch.float64).cpu()
+
+
+def _as_result(r, t: int, camera: PinholeCamera | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """pose (31,), joints (51, 3), vertices (P, 3) or None of a result; with ``camera`` (the true
+    one, camera unknown to the tracker) joints and vertices are mapped into the true world."""
     pose, joints = getattr(r, "pose", None), getattr(r, "joints", None)
     if pose is None or joints is None:
         raise TorchtrackError(f"frame {t}: tracker result lacks .pose or .joints")
+    if camera is not None:
+        from ..sensor.camera import transform_points
+
+        M = _true_world(r, t, camera)
+        joints = transform_points(M, torch.as_tensor(joints).detach().double().cpu())
+        v = getattr(r, "vertices", None)
+        verts = None if v is None else transform_points(M, torch.as_tensor(v).detach().double().cpu())
+        r = FrameResult(pose, joints, verts)
     pose = torch.as_tensor(pose).detach().reshape(-1).float().cpu()
     joints = torch.as_tensor(joints).detach().float().cpu()
     if pose.shape != (sk.NUM_DOF,) or joints.shape != (sk.NUM_JOINTS, 3):
@@ -399,7 +460,9 @@ def evaluate_clip(name: str, factory: TrackerFactory, info: ClipInfo, clip: Clip
     cfg, model, cam = info.config, info.model, info.camera
     t_start = time.perf_counter()
     tracker = factory(info)
-    tracker.reset(info.actor, cam)
+    tracker.reset(info.actor, cfg.tracker_camera())
+    unknown = None if cfg.camera_known else cam
+    lost = 0
     setup_time = time.perf_counter() - t_start
     T = info.num_frames
     poses, joints = torch.zeros(T, sk.NUM_DOF), torch.zeros(T, sk.NUM_JOINTS, 3)
@@ -413,7 +476,8 @@ def evaluate_clip(name: str, factory: TrackerFactory, info: ClipInfo, clip: Clip
         t0 = time.perf_counter()
         r = tracker.step(depth)
         step_time += time.perf_counter() - t0
-        poses[t], joints[t], verts = _as_result(r, t)
+        poses[t], joints[t], verts = _as_result(r, t, unknown)
+        lost += int(bool(getattr(r, "lost", False)))
         if t % cfg.surface_every:
             continue
         if verts is None:
@@ -425,7 +489,7 @@ def evaluate_clip(name: str, factory: TrackerFactory, info: ClipInfo, clip: Clip
     gt = info.ground_truth
     jerr = joint_tracking_error(joints, gt.joints.float(), gt.rotations.float())
     result = ClipResult(name, info.actor_name, info.difficulty, T, jerr, float(surface.nanmean()), surface, poses,
-                        step_time, T / max(step_time, 1e-9), setup_time, time.perf_counter() - t_start)
+                        step_time, T / max(step_time, 1e-9), setup_time, time.perf_counter() - t_start, lost)
     return result, kept
 
 

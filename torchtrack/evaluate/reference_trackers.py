@@ -30,8 +30,8 @@ from .benchmark import ClipInfo, FrameResult, GroundTruth
 class OracleTracker:
     """Replays the ground truth: frame t returns pose (31,) and joints (51, 3) of frame t, vertices None."""
 
-    def __init__(self, ground_truth: GroundTruth):
-        self.ground_truth = ground_truth
+    def __init__(self, ground_truth: GroundTruth, camera: PinholeCamera | None = None):
+        self.ground_truth, self.true_camera = ground_truth, camera
         self.frame = 0
         self.actor: Actor | None = None
 
@@ -41,7 +41,8 @@ class OracleTracker:
     def step(self, depth: torch.Tensor) -> FrameResult:
         t = min(self.frame, self.ground_truth.poses.shape[0] - 1)
         self.frame += 1
-        return FrameResult(self.ground_truth.poses[t], self.ground_truth.joints[t], None)
+        T = None if self.true_camera is None else self.true_camera.T_cam_from_world
+        return FrameResult(self.ground_truth.poses[t], self.ground_truth.joints[t], None, T)
 
 
 class TrivialTracker:
@@ -88,12 +89,12 @@ class TrivialTracker:
             self.delta = (self._centroid(depth, fg) - self.anchor).to(self.vertices0)
         pose = self.pose0.clone()
         pose[:3] += self.delta
-        return FrameResult(pose, self.joints0 + self.delta, self.vertices0 + self.delta)
+        return FrameResult(pose, self.joints0 + self.delta, self.vertices0 + self.delta, self.camera.T_cam_from_world)
 
 
 def oracle_factory(clip: ClipInfo) -> OracleTracker:
     """The oracle for ``clip`` (reads its ground truth)."""
-    return OracleTracker(clip.ground_truth)
+    return OracleTracker(clip.ground_truth, clip.camera)
 
 
 def trivial_factory(clip: ClipInfo) -> TrivialTracker:

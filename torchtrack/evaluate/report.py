@@ -62,7 +62,7 @@ def _result_record(r, every: int) -> dict:
         "tracker": r.tracker, "actor": r.actor, "difficulty": r.difficulty, "frames": r.num_frames,
         "surface_mm": _mm(r.surface_mean), "joint_mm": _mm(r.joint.mean), "joint_plain_mm": _mm(r.joint.mean_plain),
         "fps": r.fps, "step_time_s": r.step_time_s, "setup_time_s": r.setup_time_s,
-        "eval_time_s": r.eval_time_s,
+        "eval_time_s": r.eval_time_s, "lost_frames": r.lost_frames,
         "per_joint_mm": dict(zip(r.joint.joint_names, _mm_list(r.joint.per_joint))),
         "per_joint_plain_mm": dict(zip(r.joint.joint_names, _mm_list(r.joint.per_joint_plain))),
         "joint_offsets_mm": [_mm_list(o) for o in r.joint.offsets],
@@ -112,7 +112,7 @@ def report_numbers(bench) -> dict:
     records = [_result_record(r, cfg.surface_every) for r in bench.results]
     actors, diffs, trackers = list(cfg.actors), list(cfg.difficulties), list(bench.trackers)
     tables = {key: sequence_table(records, key, trackers, actors, diffs)
-              for key in ("surface_mm", "joint_mm", "joint_plain_mm", "fps")}
+              for key in ("surface_mm", "joint_mm", "joint_plain_mm", "fps", "lost_frames")}
     per_joint = {t: per_joint_table(records, t, diffs) for t in trackers}
     return {"config": cfg.to_dict(), "camera": cfg.camera().to_dict(), "trackers": trackers,
             "timings_s": bench.timings, "clips": bench.clips, "tables": tables, "per_joint_mm": per_joint,
@@ -149,7 +149,9 @@ def report_markdown(numbers: dict, files: Sequence[str]) -> str:
     out = ["# torchtrack benchmark", "",
            (f"Actors {', '.join(actors)} x difficulties {', '.join(diffs)}, take 2 (evaluation); "
            f"{cfg['seconds']:g} s per clip at {cfg['fps']:g} fps ({frames} frames in all); "
-           f"{cam['width']}x{cam['height']} depth camera ({cam['name']}) at (0, -2.6, 1.0) m looking along +Y; "
+           f"{cam['width']}x{cam['height']} depth camera ({cam['name']}), view {cfg.get('view', 'level')} "
+           f"(2.6 m in front of the actor), extrinsics "
+           f"{'given to the trackers' if cfg.get('camera_known', True) else 'withheld (estimated from the depth)'}; "
            f"Kinect v1 noise {'on' if cfg['noise']['enabled'] else 'off'}; seed {cfg['seed']}. "
            f"Surface error: {100 * cfg['quantile']:g}% quantile of the foreground-point-to-mesh distances "
            f"on every {cfg['surface_every']}th frame, averaged; joint error over the 20 evaluation joints, "
@@ -160,7 +162,8 @@ def report_markdown(numbers: dict, files: Sequence[str]) -> str:
     sections = (("Surface tracking error [mm] (like Table I)", "surface_mm", 1),
                 ("Joint tracking error [mm], offset-normalised (like Fig. 6)", "joint_mm", 1),
                 ("Joint tracking error [mm], without offset normalisation", "joint_plain_mm", 1),
-                ("Tracker frame rate [fps] (time inside step only)", "fps", 0))
+                ("Tracker frame rate [fps] (time inside step only)", "fps", 0),
+                ("Frames reported lost (per clip, mean)", "lost_frames", 1))
     for title, key, digits in sections:
         out += [f"## {title}", "", *_sequence_md(tab[key], trackers, actors, diffs, digits), ""]
     for t in trackers:

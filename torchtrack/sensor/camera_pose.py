@@ -40,7 +40,7 @@ from .camera import PinholeCamera
 from .scene import Plane
 
 __all__ = ["CameraPose", "CameraPoseConfig", "estimate_camera_pose", "camera_pose_of",
-           "camera_from_angles", "floor_transform", "up_in_camera", "pitch_roll", "SOURCES"]
+           "camera_from_angles", "cameras_with_pose", "floor_transform", "up_in_camera", "pitch_roll", "SOURCES"]
 
 #: Where a camera pose came from.
 SOURCES = ("given", "floor", "level-fallback")
@@ -358,3 +358,22 @@ def _level_fallback(frames: np.ndarray, camera: PinholeCamera, stature: float | 
                           f"z = 0 {how}")
     return CameraPose(T_level, "level-fallback", 0.0, 0.0, 0.0, 0.0, None, 0,
                       "no floor and nobody in view: a level camera at the world origin is assumed")
+
+
+def cameras_with_pose(frames, cameras: list[PinholeCamera], *, stature: float | None = None,
+                      config: CameraPoseConfig = CameraPoseConfig()):
+    """Cameras for frames (each (H, W) metres) of one recording, and the pose used (None when
+    every camera came with extrinsics). The cameras without extrinsics must be one camera; they
+    share one estimate from all their frames. A floor found gives them its extrinsics; without a
+    floor they stay without (the shape fit then assumes a level camera and no floor), as
+    ``calibrate`` and ``track`` do alike."""
+    todo = [i for i, c in enumerate(cameras) if not c.has_extrinsics]
+    if not todo:
+        return list(cameras), None
+    if any(cameras[i] != cameras[todo[0]] for i in todo):
+        raise TorchtrackError("frames without extrinsics must come from one camera (give one camera for all)")
+    pose = estimate_camera_pose(torch.stack([torch.as_tensor(frames[i]) for i in todo]), cameras[todo[0]],
+                                stature=stature, config=config)
+    if not pose.floor_known:
+        return list(cameras), pose
+    return [pose.apply(c) if i in todo else c for i, c in enumerate(cameras)], pose

@@ -198,10 +198,14 @@ def fitted_actor(clip) -> Actor:
     calibration pair (front and back, noisy), cached per actor: the end-to-end personalised setting."""
     from ..fit import fit_shape
 
-    key = (clip.actor_name, clip.config.seed, clip.config.preset, clip.model.model_checksum)
+    from ..sensor.camera_pose import cameras_with_pose
+
+    cfg = clip.config
+    key = (clip.actor_name, cfg.seed, cfg.preset, cfg.view, cfg.camera_known, clip.model.model_checksum)
     if key not in _FITTED:
         depth = clip.calibration_depth()
-        fit = fit_shape(list(depth), clip.camera, views=["front", "back"], model=clip.model)
+        cams, _ = cameras_with_pose(list(depth), [cfg.tracker_camera()] * len(depth))
+        fit = fit_shape(list(depth), cams, views=["front", "back"], model=clip.model)
         _FITTED[key] = fit.actor(clip.model, f"{clip.actor_name}-fit")
         log.info("fitted %s: %.1f s", clip.actor_name, fit.fit_time_s)
     return _FITTED[key]
