@@ -160,11 +160,14 @@ def score_hypotheses(posed: Posed, stream: torch.Tensor, observations: Sequence[
 
 
 def replace_at_cloud(poses: torch.Tensor, posed: Posed, stream: torch.Tensor, observations: Sequence[Observation],
-                     num_vertices: int = 400) -> tuple[torch.Tensor, torch.Tensor]:
+                     num_vertices: int = 400, rounds: int = 2) -> tuple[torch.Tensor, torch.Tensor]:
     """Translate hypotheses so their facing surface centroid meets the cloud centroid.
 
-    poses (H, 31), posed tracking vertices (H, M, 3) of those poses. Returns (new poses (H, 31),
-    shifts (H, 3)); ``posed`` vertices move by the shift (the caller adds it)."""
+    Only the part of the body inside the image counts (a body cut by the frame, say an upper
+    body at 1 m, must not be pulled up by its unseen legs): after a first placement, ``rounds``
+    more use only the vertices that then project into the image. poses (H, 31), posed
+    tracking vertices (H, M, 3) of those poses. Returns (new poses (H, 31), shifts (H, 3));
+    ``posed`` vertices move by the shift (the caller adds it)."""
     v = posed.vertices[:, :num_vertices]
     n = posed.normals[:, :num_vertices]
     cam = torch.stack([o.camera_position.to(v) for o in observations])[stream]  # (H, 3)
@@ -172,11 +175,27 @@ def replace_at_cloud(poses: torch.Tensor, posed: Posed, stream: torch.Tensor, ob
     ray = v - cam[:, None]
     ray = ray / ray.norm(dim=-1, keepdim=True).clamp_min(1e-9)
     w = (-(ray * n).sum(-1)).clamp_min(0)  # projected area per vertex area
-    mean = (w[..., None] * v).sum(1) / w.sum(1, keepdim=True).clamp_min(1e-9)
-    shift = cen - mean
+    shift = torch.zeros_like(cen)
+    for r in range(rounds + 1):
+        wr = w if r == 0 else w * _in_image(v + shift[:, None], n, stream, observations)
+        if r and bool((wr.sum(1) <= 0).any()):
+            wr = torch.where(wr.sum(1, keepdim=True) > 0, wr, w)
+        mean = (wr[..., None] * v).sum(1) / wr.sum(1, keepdim=True).clamp_min(1e-9)
+        shift = cen - mean
     out = poses.clone()
     out[:, :3] = out[:, :3] + shift
     return out, shift
+
+
+def _in_image(v: torch.Tensor, n: torch.Tensor, stream: torch.Tensor,
+              observations: Sequence[Observation]) -> torch.Tensor:
+    """(H, M) float: 1 where the vertex (model space) projects into its stream's image."""
+    out = torch.zeros(v.shape[:2], dtype=v.dtype, device=v.device)
+    for b, obs in enumerate(observations):
+        hs = (stream == b).nonzero().squeeze(1)
+        if hs.numel() and obs is not None:
+            out[hs] = visible_mask(v[hs], n[hs], obs, 0.0, occlusion=False).to(v.dtype)
+    return out
 
 
 def confidence_from_score(score: torch.Tensor, cfg: FusionConfig = FusionConfig()) -> torch.Tensor:
