@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import tempfile
 import zipfile
+import zlib
 from pathlib import Path
-from typing import Mapping
+from typing import IO, Iterator, Mapping
 
 import numpy as np
 
@@ -53,6 +55,28 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
 
 
+@contextlib.contextmanager
+def atomic_open(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
+    """Stream a file into place: yields a handle on a temp file in the same folder, renamed to
+    ``path`` when the block ends without an exception (removed otherwise). ``mode`` "w" or "wb"."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, mode, **({} if "b" in mode else {"encoding": "utf-8", "newline": "\n"})) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
 def save_npz_checked(path: str | os.PathLike, arrays: Mapping[str, np.ndarray],
                      compressed: bool = True) -> Path:
     """Save arrays (no object dtypes) plus a content checksum, atomically."""
@@ -78,10 +102,22 @@ def load_npz_checked(path: str | os.PathLike, required: Mapping[str, int] | None
     path = Path(path)
     if not path.exists():
         raise DataFileError(path, f"{what} not found")
+    if path.is_dir():
+        raise DataFileError(path, f"is a folder, expected a {what} (.npz)")
+    if path.stat().st_size == 0:
+        raise DataFileError(path, f"{what} is empty (0 bytes)")
     try:
-        with np.load(path, allow_pickle=False) as z:
+        z = np.load(path, allow_pickle=False)
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise DataFileError(path, f"{what} is a single .npy array, not an npz archive")
+        with z:
             arrays = {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as exc:
+    except DataFileError:
+        raise
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError, zlib.error, KeyError) as exc:
+        if "allow_pickle" in str(exc):
+            raise DataFileError(path, f"{what} holds pickled Python objects; torchtrack files load without "
+                                      "pickle") from None
         raise DataFileError(path, f"{what} is truncated or not an npz archive ({exc})") from None
     if CHECKSUM_KEY not in arrays:
         raise DataFileError(path, f"{what} carries no checksum")

@@ -73,10 +73,15 @@ class Actor:
     @classmethod
     def load(cls, path: str | os.PathLike, model=None) -> "Actor":
         """Load an actor file; with ``model``, refuse one made for a different body model."""
-        a = load_npz_checked(path, {"rest_vertices": 2, "format_version": 0}, what="actor file")
+        a = load_npz_checked(path, {"rest_vertices": 2, "format_version": 0, "name": 0, "source": 0},
+                             what="actor file")
+        if not np.issubdtype(a["format_version"].dtype, np.integer):
+            raise DataFileError(path, f"actor file format_version has dtype {a['format_version'].dtype}, "
+                                      "expected an integer")
         if int(a["format_version"]) != ACTOR_FORMAT_VERSION:
             raise DataFileError(path, f"actor file version {int(a['format_version'])}, "
                                       f"this torchtrack reads {ACTOR_FORMAT_VERSION}")
+        _check_arrays(path, a)
         checksum = str(a.get("model_checksum", ""))
         if model is not None:
             if a["rest_vertices"].shape != tuple(model.template.shape):
@@ -85,5 +90,32 @@ class Actor:
             if checksum and model.model_checksum and checksum != model.model_checksum:
                 raise DataFileError(path, "actor was made with a different body model "
                                           f"({checksum[:12]}..., loaded model {model.model_checksum[:12]}...)")
-        shape = torch.from_numpy(a["shape"].copy()) if "shape" in a else None
-        return cls(str(a["name"]), torch.from_numpy(a["rest_vertices"].copy()), shape, str(a["source"]), checksum)
+        shape = torch.from_numpy(a["shape"].astype(np.float32)) if "shape" in a else None
+        return cls(str(a["name"]), torch.from_numpy(a["rest_vertices"].astype(np.float32)), shape, str(a["source"]),
+                   checksum)
+
+
+#: A rest body outside this height range (metres) is not a person in metres.
+_HEIGHT_RANGE_M = (0.5, 2.8)
+
+
+def _check_arrays(path, a: dict) -> None:
+    """Clear errors for an actor file's arrays: text fields, dtypes, shapes, finite metres."""
+    for key in ("name", "source", "model_checksum"):
+        if key in a and a[key].dtype.kind != "U":
+            raise DataFileError(path, f"actor file field {key!r} must be text, got dtype {a[key].dtype}")
+    if not str(a["name"]).strip():
+        raise DataFileError(path, "actor file has an empty name")
+    v = a["rest_vertices"]
+    if not np.issubdtype(v.dtype, np.floating) or v.shape[1:] != (3,) or v.shape[0] < 4:
+        raise DataFileError(path, f"actor rest_vertices is {v.dtype} {v.shape}, expected float (P, 3)")
+    if not np.isfinite(v).all():
+        raise DataFileError(path, f"actor rest_vertices holds {int((~np.isfinite(v)).sum())} NaN/inf values")
+    height = float(v[:, 2].max() - v[:, 2].min())
+    if not _HEIGHT_RANGE_M[0] <= height <= _HEIGHT_RANGE_M[1]:
+        raise DataFileError(path, f"actor body is {height:.3g} m tall (z extent); rest vertices must be metres, "
+                                  f"z up, a person between {_HEIGHT_RANGE_M[0]} and {_HEIGHT_RANGE_M[1]} m")
+    if "shape" in a:
+        sh = a["shape"]
+        if not np.issubdtype(sh.dtype, np.floating) or sh.ndim != 1 or not np.isfinite(sh).all():
+            raise DataFileError(path, f"actor shape must be finite floats (S,), got {sh.dtype} {sh.shape}")

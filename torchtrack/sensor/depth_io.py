@@ -28,7 +28,13 @@ Other readers: :func:`load_depth_array` for .npy/.npz stacks (T, H, W)
 :func:`read_raw_depth` for headerless little-endian uint16 frames such as the
 Kinect v1 recordings (millimetres), and :func:`open_sequence`, which picks the
 reader. Every sequence returns float32 metres tensors; bad files raise
-:class:`DataFileError` naming the file.
+:class:`DataFileError` naming the file. A fault confined to one frame (a truncated or
+corrupt PNG, the wrong bit depth or size, NaN/inf or negative values in one frame of a
+stack) raises :class:`FrameError`, a :class:`DataFileError` with a short ``reason`` code
+(:data:`FRAME_FAULTS`), so that a tracker can mark that frame lost and carry on;
+:func:`check_depth_frame` adds the checks of a frame that reads but cannot be used (all
+zero, or no depth within :data:`MAX_DEPTH_M`). Whole-file faults (a bad manifest,
+timestamps that do not increase, a stack of the wrong shape) stay :class:`DataFileError`.
 """
 
 from __future__ import annotations
@@ -38,6 +44,8 @@ import logging
 import os
 import shutil
 import tempfile
+import zipfile
+import zlib
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,11 +57,15 @@ import torch
 from ..errors import DataFileError, TorchtrackError
 from ..io_utils import load_npz_checked, save_npz_checked
 from .camera import PinholeCamera
+from .input_checks import (FRAME_FAULTS, MAX_DEPTH_M, MAX_IMAGE_SIDE, FrameError, number_field, read_json_object,
+                           camera_from_json, check_depth_frame, read_camera_json)
 
 __all__ = [
     "FORMAT_NAME", "FORMAT_VERSION", "Frame", "GroundTruth", "DepthSequence", "Sequence",
     "ArraySequence", "RawSequence", "SequenceWriter", "write_sequence", "open_sequence",
     "read_depth_png", "encode_depth_png", "load_depth_array", "read_raw_depth",
+    "FrameError", "FRAME_FAULTS", "MAX_DEPTH_M", "MAX_IMAGE_SIDE", "check_depth_frame", "read_camera_json",
+    "StackSequence",
 ]
 
 log = logging.getLogger(__name__)
@@ -119,30 +131,37 @@ def encode_depth_png(depth_m, depth_scale: float = 0.001) -> bytes:
 
 def read_depth_png(path: str | Path, depth_scale: float = 0.001,
                    shape: tuple[int, int] | None = None) -> np.ndarray:
-    """A 16-bit depth PNG -> (H, W) float32 metres; checks signature, completeness, bit depth, size."""
+    """A 16-bit depth PNG -> (H, W) float32 metres; checks signature, completeness, bit depth, size.
+
+    Every problem raises :class:`FrameError` naming the file (and a reason code)."""
     import cv2
 
     path = Path(path)
+    if path.is_dir():
+        raise FrameError(path, "is a folder, expected a 16-bit depth PNG file", "unreadable")
     try:
         data = path.read_bytes()
     except OSError as exc:
-        raise DataFileError(path, f"cannot read depth PNG ({exc.strerror or exc})") from None
+        raise FrameError(path, f"cannot read depth PNG ({exc.strerror or exc})", "unreadable") from None
+    if not data:
+        raise FrameError(path, "PNG file is empty (0 bytes)", "truncated")
     if not data.startswith(_PNG_SIGNATURE):
-        raise DataFileError(path, "not a PNG file (bad signature)")
+        raise FrameError(path, "not a PNG file (bad signature)", "corrupt")
     if _PNG_END not in data[-16:]:
-        raise DataFileError(path, "PNG is truncated (no IEND chunk at the end)")
+        raise FrameError(path, "PNG is truncated (no IEND chunk at the end)", "truncated")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise DataFileError(path, "PNG could not be decoded (corrupted data)")
+        raise FrameError(path, "PNG could not be decoded (corrupted data)", "corrupt")
     if img.dtype != np.uint16:
         bits = 8 * img.dtype.itemsize
-        raise DataFileError(path, f"PNG is {bits}-bit; depth frames must be 16-bit single-channel "
-                                  f"(value * depth_scale = metres)")
+        raise FrameError(path, f"PNG is {bits}-bit; depth frames must be 16-bit single-channel "
+                               f"(value * depth_scale = metres)", "bit_depth")
     if img.ndim != 2:
-        raise DataFileError(path, f"PNG has {img.shape[2]} channels; depth frames must be single-channel")
+        raise FrameError(path, f"PNG has {img.shape[2]} channels; depth frames must be single-channel",
+                         "bit_depth")
     if shape is not None and img.shape != tuple(shape):
-        raise DataFileError(path, f"frame is {img.shape[1]}x{img.shape[0]} (WxH) but the camera is "
-                                  f"{shape[1]}x{shape[0]}")
+        raise FrameError(path, f"frame is {img.shape[1]}x{img.shape[0]} (WxH) but the camera is "
+                               f"{shape[1]}x{shape[0]}", "wrong_size")
     return (img.astype(np.float32) * np.float32(depth_scale))
 
 
@@ -151,30 +170,35 @@ def read_raw_depth(path: str | Path, width: int, height: int, depth_scale: float
     """A headerless raw frame (row-major, little-endian uint16 by default) -> (H, W) float32 metres."""
     path = Path(path)
     itemsize = np.dtype(dtype).itemsize
+    if path.is_dir():
+        raise FrameError(path, "is a folder, expected a raw depth frame file", "unreadable")
     try:
         size = path.stat().st_size
     except OSError as exc:
-        raise DataFileError(path, f"cannot read raw depth frame ({exc.strerror or exc})") from None
+        raise FrameError(path, f"cannot read raw depth frame ({exc.strerror or exc})", "unreadable") from None
     expected = width * height * itemsize
     if size != expected:
-        raise DataFileError(path, f"raw frame has {size} bytes, expected {width}x{height}x{itemsize} = "
-                                  f"{expected}; check width, height and dtype")
-    a = np.fromfile(path, dtype=dtype).reshape(height, width)
+        raise FrameError(path, f"raw frame has {size} bytes, expected {width}x{height}x{itemsize} = "
+                               f"{expected}; check width, height and dtype",
+                         "truncated" if size < expected else "wrong_size")
+    try:
+        a = np.fromfile(path, dtype=dtype).reshape(height, width)
+    except (OSError, ValueError) as exc:
+        raise FrameError(path, f"cannot read raw depth frame ({exc})", "unreadable") from None
     return torch.from_numpy(a.astype(np.float32) * np.float32(depth_scale))
 
 
-def load_depth_array(path: str | Path, depth_scale: float | None = None,
-                     key: str | None = None) -> torch.Tensor:
-    """A .npy/.npz depth stack (T, H, W) or single frame (H, W) -> (T, H, W) float32 metres.
-
-    Integer arrays are depth units times ``depth_scale`` (default 0.001: millimetres);
-    float arrays are metres unless ``depth_scale`` is given. An .npz holds the stack
-    under ``key`` (default: ``depth``, or its only array). Missing depth must be 0;
-    NaN, inf or negative values are rejected.
-    """
+def _read_stack(path: str | Path, key: str | None = None, mmap: bool = False) -> np.ndarray:
+    """The raw depth stack (T, H, W) (or (1, H, W)) of an .npy/.npz file, structure checked
+    (readable, no pickle, integer or float dtype, 2 or 3 dims); values are not looked at.
+    ``mmap``: map an .npy instead of reading it (frames are read when used)."""
     path = Path(path)
     if not path.exists():
         raise DataFileError(path, "depth array file not found")
+    if path.is_dir():
+        raise DataFileError(path, "is a folder, expected an .npy/.npz depth stack file")
+    if path.stat().st_size == 0:
+        raise DataFileError(path, "depth array file is empty (0 bytes)")
     try:
         if path.suffix == ".npz":
             with np.load(path, allow_pickle=False) as z:
@@ -184,10 +208,13 @@ def load_depth_array(path: str | Path, depth_scale: float | None = None,
                     raise DataFileError(path, f"npz holds {names}; say which is the depth stack (key=...)")
                 a = z[name]
         else:
-            a = np.load(path, allow_pickle=False)
+            _check_npy_size(path)
+            a = np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
     except DataFileError:
         raise
-    except (OSError, ValueError, EOFError) as exc:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+        if "allow_pickle" in str(exc):
+            raise DataFileError(path, "holds pickled Python objects, not a numeric depth array") from None
         raise DataFileError(path, f"not a readable npy/npz array ({exc})") from None
     if a.ndim == 2:
         a = a[None]
@@ -195,14 +222,75 @@ def load_depth_array(path: str | Path, depth_scale: float | None = None,
         raise DataFileError(path, f"depth stack must be (T, H, W) or (H, W), got shape {a.shape}")
     if not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)):
         raise DataFileError(path, f"depth stack has dtype {a.dtype}; expected integers or floats")
+    return a
+
+
+def _check_npy_size(path: Path) -> None:
+    """A truncated .npy names its declared and actual sizes (numpy's own error does not)."""
+    with open(path, "rb") as f:
+        try:
+            fmt = np.lib.format
+            version = fmt.read_magic(f)
+            read = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
+            shape, _, dtype = read(f)
+        except (ValueError, EOFError, SyntaxError, UnicodeDecodeError):
+            raise DataFileError(path, "not an .npy array (bad header)") from None
+        start = f.tell()
+    need = int(np.prod(shape)) * dtype.itemsize
+    have = path.stat().st_size - start
+    if dtype.hasobject:
+        raise DataFileError(path, "holds pickled Python objects, not a numeric depth array")
+    if have < need:
+        raise DataFileError(path, f"truncated: the header declares {shape} {dtype} ({need} bytes of data), "
+                                  f"the file holds {have}")
+
+
+def _stack_scale(a: np.ndarray, depth_scale: float | None) -> float:
+    return depth_scale if depth_scale is not None else (0.001 if np.issubdtype(a.dtype, np.integer) else 1.0)
+
+
+def _frame_values(a: np.ndarray, source, frame: int | None) -> None:
+    """FrameError for NaN/inf or negative values in a raw frame or stack ``a``."""
+    where = "" if frame is None else f"frame {frame}: "
     if np.issubdtype(a.dtype, np.floating):
-        bad = int((~np.isfinite(a)).sum())
+        bad = int(a.size - np.isfinite(a).sum())
         if bad:
-            raise DataFileError(path, f"depth stack contains {bad} NaN/inf values; mark missing depth with 0")
-    if (a < 0).any():
-        raise DataFileError(path, "depth stack contains negative values")
-    scale = depth_scale if depth_scale is not None else (0.001 if np.issubdtype(a.dtype, np.integer) else 1.0)
-    return torch.from_numpy((a.astype(np.float64) * scale).astype(np.float32))
+            raise FrameError(source, f"{where}depth contains {bad} NaN/inf values; mark missing depth with 0",
+                             "non_finite", frame)
+    if not np.issubdtype(a.dtype, np.unsignedinteger) and (a < 0).any():
+        raise FrameError(source, f"{where}depth contains {int((a < 0).sum())} negative values", "negative", frame)
+
+
+def _to_metres(a: np.ndarray, scale: float) -> torch.Tensor:
+    return torch.from_numpy((np.asarray(a).astype(np.float64) * scale).astype(np.float32))
+
+
+def load_depth_array(path: str | Path, depth_scale: float | None = None,
+                     key: str | None = None) -> torch.Tensor:
+    """A .npy/.npz depth stack (T, H, W) or single frame (H, W) -> (T, H, W) float32 metres.
+
+    Integer arrays are depth units times ``depth_scale`` (default 0.001: millimetres);
+    float arrays are metres unless ``depth_scale`` is given. An .npz holds the stack
+    under ``key`` (default: ``depth``, or its only array). Missing depth must be 0;
+    NaN, inf or negative values are rejected, naming the frames (:func:`open_sequence`
+    instead loses only the frames that hold them).
+    """
+    a = _read_stack(path, key)
+    try:
+        _frame_values(a, path, None)
+    except FrameError as exc:
+        frames = [t for t in range(len(a)) if not _frame_ok(a[t])]
+        shown = ", ".join(map(str, frames[:10])) + (", ..." if len(frames) > 10 else "")
+        raise DataFileError(path, f"{exc.problem} (frames {shown})") from None
+    return _to_metres(a, _stack_scale(a, depth_scale))
+
+
+def _frame_ok(a: np.ndarray) -> bool:
+    try:
+        _frame_values(a, "", None)
+    except FrameError:
+        return False
+    return True
 
 
 # ------------------------------------------------------------------------ sequences
@@ -254,34 +342,34 @@ class Sequence(DepthSequence):
         self.path = Path(path)
         manifest_path = self.path / "camera.json"
         if not self.path.is_dir():
-            raise DataFileError(self.path, "sequence folder not found")
+            raise DataFileError(self.path, "sequence folder not found" if not self.path.exists() else
+                                "is a file, expected a sequence folder (camera.json + depth/*.png)")
         if not manifest_path.exists():
             raise DataFileError(manifest_path, "missing camera.json (intrinsics); a sequence folder "
                                                "needs one, or open raw frames with camera=...")
         manifest = self._read_manifest(manifest_path)
-        self.camera = PinholeCamera.from_dict(manifest, source=manifest_path)
-        self.depth_scale = float(manifest.get("depth_scale", 0.001))
-        self.files = sorted((self.path / "depth").glob("*.png"))
-        declared = manifest.get("num_frames")
-        if declared is not None and int(declared) != len(self.files):
-            raise DataFileError(self.path / "depth", f"camera.json declares {declared} frames but "
-                                                     f"{len(self.files)} PNGs are present")
+        self.camera = camera_from_json(manifest, manifest_path)
+        self.depth_scale = number_field(manifest, "depth_scale", manifest_path, low=1e-7, high=1.0, default=0.001)
+        depth_dir = self.path / "depth"
+        if not depth_dir.is_dir():
+            raise DataFileError(depth_dir, "missing depth/ folder of 16-bit PNG frames" if not depth_dir.exists()
+                                else "is a file, expected the depth/ folder of 16-bit PNG frames")
+        self.files = sorted(depth_dir.glob("*.png"))
+        declared = number_field(manifest, "num_frames", manifest_path, integer=True, low=0)
+        if declared is not None and declared != len(self.files):
+            raise DataFileError(depth_dir, f"camera.json declares {declared} frames but "
+                                           f"{len(self.files)} PNGs are present")
         self.timestamps = self._read_timestamps(manifest, manifest_path)
         self._gt_path = self.path / "ground_truth.npz"
 
     @staticmethod
     def _read_manifest(path: Path) -> dict:
-        try:
-            manifest = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise DataFileError(path, f"not a readable JSON manifest ({exc})") from None
-        if not isinstance(manifest, dict):
-            raise DataFileError(path, "camera.json must hold a JSON object")
+        manifest = read_json_object(path, "sequence manifest")
         if manifest.get("format", FORMAT_NAME) != FORMAT_NAME:
             raise DataFileError(path, f"format is {manifest.get('format')!r}, expected {FORMAT_NAME!r}")
-        if int(manifest.get("version", FORMAT_VERSION)) > FORMAT_VERSION:
-            raise DataFileError(path, f"format version {manifest['version']} is newer than this reader "
-                                      f"({FORMAT_VERSION})")
+        version = number_field(manifest, "version", path, integer=True, low=1, default=FORMAT_VERSION)
+        if version > FORMAT_VERSION:
+            raise DataFileError(path, f"format version {version} is newer than this reader ({FORMAT_VERSION})")
         return manifest
 
     def _read_timestamps(self, manifest: dict, manifest_path: Path) -> np.ndarray:
@@ -290,22 +378,32 @@ class Sequence(DepthSequence):
         if ts_path.exists():
             try:
                 ts = np.atleast_1d(np.loadtxt(ts_path, dtype=np.float64, ndmin=1))
-            except ValueError as exc:
+            except (ValueError, OSError) as exc:
                 raise DataFileError(ts_path, f"timestamps must be one number (seconds) per line ({exc})") from None
             source: Path = ts_path
         elif "timestamps" in manifest:
-            ts, source = np.asarray(manifest["timestamps"], dtype=np.float64), manifest_path
+            try:
+                ts = np.asarray(manifest["timestamps"], dtype=np.float64).reshape(-1)
+            except (TypeError, ValueError):
+                raise DataFileError(manifest_path, "field 'timestamps' must be a list of numbers (seconds)") from None
+            source = manifest_path
         else:
-            return _default_timestamps(n, float(manifest.get("fps", DEFAULT_FPS)))
+            return _default_timestamps(n, number_field(manifest, "fps", manifest_path, low=1e-3, high=1e4,
+                                                  default=DEFAULT_FPS))
         if len(ts) != n:
             raise DataFileError(source, f"{len(ts)} timestamps for {n} frames")
         if not np.isfinite(ts).all():
             raise DataFileError(source, "timestamps contain NaN/inf")
+        back = np.flatnonzero(np.diff(ts) <= 0)
+        if len(back):
+            k = int(back[0])
+            raise DataFileError(source, f"timestamps must increase: frame {k + 1} ({ts[k + 1]:.6f} s) is not after "
+                                        f"frame {k} ({ts[k]:.6f} s); {len(back)} such steps")
         return ts
 
     def depth(self, index: int) -> torch.Tensor:
         i = self._index(int(index))
-        return torch.from_numpy(read_depth_png(self.files[i], self.depth_scale, self.camera.shape))
+        return torch.from_numpy(_with_frame(read_depth_png, i, self.files[i], self.depth_scale, self.camera.shape))
 
     @property
     def ground_truth(self) -> GroundTruth | None:
@@ -337,6 +435,29 @@ class ArraySequence(DepthSequence):
         return self._depth[self._index(int(index))]
 
 
+class StackSequence(ArraySequence):
+    """An .npy/.npz depth stack on disk: the raw array (T, H, W) (an .npy memory-mapped) is
+    converted one frame at a time, so a frame with NaN/inf or negative values raises
+    :class:`FrameError` for that frame only. ``scale``: metres per unit."""
+
+    def __init__(self, array: np.ndarray, camera: PinholeCamera, scale: float, source: str | Path,
+                 timestamps=None, fps: float = DEFAULT_FPS):
+        if tuple(array.shape[1:]) != camera.shape:
+            raise DataFileError(source, f"depth stack is {tuple(array.shape)}, expected (T, "
+                                        f"{camera.height}, {camera.width}) for the camera")
+        self.camera, self._array, self.scale, self.source = camera, array, float(scale), Path(source)
+        self.timestamps = (_default_timestamps(len(array), fps) if timestamps is None
+                           else np.asarray(timestamps, dtype=np.float64))
+        if len(self.timestamps) != len(array):
+            raise DataFileError(source, f"{len(self.timestamps)} timestamps for {len(array)} frames")
+
+    def depth(self, index: int) -> torch.Tensor:
+        i = self._index(int(index))
+        a = np.asarray(self._array[i])
+        _frame_values(a, self.source, i)
+        return _to_metres(a, self.scale)
+
+
 class RawSequence(DepthSequence):
     """Headerless raw frames (one file each, sorted by name) with a given camera."""
 
@@ -359,8 +480,17 @@ class RawSequence(DepthSequence):
 
     def depth(self, index: int) -> torch.Tensor:
         i = self._index(int(index))
-        return read_raw_depth(self.files[i], self.camera.width, self.camera.height,
-                              self.depth_scale, self.dtype)
+        return _with_frame(read_raw_depth, i, self.files[i], self.camera.width, self.camera.height,
+                           self.depth_scale, self.dtype)
+
+
+def _with_frame(read, index: int, *args):
+    """``read(*args)``, its FrameError tagged with the frame index."""
+    try:
+        return read(*args)
+    except FrameError as exc:
+        exc.frame = index
+        raise
 
 
 def open_sequence(path: str | Path, camera: PinholeCamera | None = None, **kwargs) -> DepthSequence:
@@ -370,25 +500,29 @@ def open_sequence(path: str | Path, camera: PinholeCamera | None = None, **kwarg
     Stacks, PNGs and raw frames carry no intrinsics: pass ``camera`` (or put a camera.json beside them).
     """
     path = Path(path)
+    if not path.exists():
+        raise DataFileError(path, "not found (expected a sequence folder, an .npy/.npz stack, a 16-bit depth PNG "
+                                  "or a folder of raw frames)")
     if path.is_dir() and (path / "camera.json").exists():
         return Sequence(path)
+    is_stack, is_png = path.suffix in (".npy", ".npz"), path.suffix.lower() == ".png"
+    if path.is_file() and not (is_stack or is_png):
+        raise DataFileError(path, "not a sequence folder, an .npy/.npz stack, a 16-bit depth PNG or a folder of "
+                                  "raw frames")
     if camera is None:
         sidecar = (path.parent if path.is_file() else path) / "camera.json"
         if not sidecar.exists():
             raise DataFileError(sidecar, "missing camera.json (intrinsics); pass camera=... for "
                                          "raw frames and npy/npz stacks")
-        camera = PinholeCamera.load_json(sidecar)
-    if path.suffix in (".npy", ".npz"):
-        return ArraySequence(load_depth_array(path, kwargs.pop("depth_scale", None)), camera,
-                             source=path, **kwargs)
-    if path.suffix.lower() == ".png" and path.is_file():
+        camera = read_camera_json(sidecar)
+    if is_stack:
+        a = _read_stack(path, mmap=path.suffix == ".npy")
+        return StackSequence(a, camera, _stack_scale(a, kwargs.pop("depth_scale", None)), path, **kwargs)
+    if is_png and path.is_file():
         scale = kwargs.pop("depth_scale", None)
         depth = read_depth_png(path, 0.001 if scale is None else scale, shape=camera.shape)
         return ArraySequence(torch.from_numpy(depth)[None], camera, source=path, **kwargs)
-    if path.is_dir():
-        return RawSequence.from_folder(path, camera, **kwargs)
-    raise DataFileError(path, "not a sequence folder, an .npy/.npz stack, a 16-bit depth PNG or a folder of "
-                              "raw frames")
+    return RawSequence.from_folder(path, camera, **kwargs)
 
 
 # --------------------------------------------------------------------------- writing

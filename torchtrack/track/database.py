@@ -84,7 +84,8 @@ class PoseLookup(NamedTuple):
 
 
 class PoseSet(NamedTuple):
-    """Candidate poses (N, 31), jump lift (N,) metres, source tag (N,) int8 (0 motion, 1 mirrored, 2 sampled)."""
+    """Candidate poses (N, 31), jump lift (N,) metres, source tag (N,) int8 (see :data:`SOURCE_NAMES`:
+    0 procedural motion, 1 its mirror image, 2 sampled, 3 real mocap, 4 its mirror image)."""
 
     poses: torch.Tensor
     lift: torch.Tensor
@@ -159,6 +160,26 @@ def library_poses(take: int = 1, seconds_per_class: float = 180.0, seed: int = 0
     return PoseSet(poses.float(), lift.float(), torch.zeros(poses.shape[0], dtype=torch.int8))
 
 
+#: Names of the PoseSet source tags.
+SOURCE_NAMES = ("procedural", "procedural-mirrored", "sampled", "mocap", "mocap-mirrored")
+
+
+def mocap_pose_set(exclude_subjects: Sequence[int] = (), path: str | os.PathLike | None = None) -> PoseSet:
+    """The shipped real-motion pose set (:func:`torchtrack.synth.mocap_poses.load_mocap_poses`),
+    without the poses of CMU subjects ``exclude_subjects`` (benchmarks keep test subjects out)."""
+    from ..synth.mocap_poses import load_mocap_poses
+
+    m = load_mocap_poses(path=path)
+    keep = ~torch.isin(m.subject, torch.tensor(list(exclude_subjects), dtype=torch.int64))
+    n = int(keep.sum())
+    return PoseSet(m.poses[keep].float(), m.lift[keep].float(), torch.full((n,), 3, dtype=torch.int8))
+
+
+def source_counts(source: torch.Tensor) -> dict[str, int]:
+    """Poses per source name of source tags (N,)."""
+    return {name: int((source == i).sum()) for i, name in enumerate(SOURCE_NAMES)}
+
+
 def bvh_poses(paths: Sequence[str | os.PathLike], model) -> PoseSet:
     """Poses of BVH files, retargeted onto the mean body by the synth BVH importer (30 fps)."""
     from ..synth.bvh import load_bvh
@@ -168,7 +189,7 @@ def bvh_poses(paths: Sequence[str | os.PathLike], model) -> PoseSet:
         return PoseSet(torch.zeros(0, sk.NUM_DOF), torch.zeros(0), torch.zeros(0, dtype=torch.int8))
     q = torch.cat([m.poses.float() for m in motions])
     lift = torch.cat([m.lift.float() for m in motions])
-    return PoseSet(q, lift, torch.zeros(q.shape[0], dtype=torch.int8))
+    return PoseSet(q, lift, torch.full((q.shape[0],), 3, dtype=torch.int8))
 
 
 def _foot_clearance(model, joints0: torch.Tensor, floor: torch.Tensor, q: torch.Tensor):
@@ -267,8 +288,8 @@ def candidate_poses(model, size: int, seed: int = 0, frame: str = "view", librar
         pool = PoseSet(*(torch.cat(t) for t in zip(*parts)))
         pool = PoseSet(*(t[torch.randperm(pool.poses.shape[0], generator=g)] for t in pool))
         if mirror:
-            pool = PoseSet(*(torch.cat(t) for t in zip(pool, PoseSet(mirror_poses(pool.poses), pool.lift,
-                                                                      torch.ones_like(pool.source)))))
+            mirrored = torch.where(pool.source == 3, 4, 1).to(torch.int8)
+            pool = PoseSet(*(torch.cat(t) for t in zip(pool, PoseSet(mirror_poses(pool.poses), pool.lift, mirrored))))
     else:
         pool = PoseSet(torch.zeros(0, sk.NUM_DOF), torch.zeros(0), torch.zeros(0, dtype=torch.int8))
     base = pool.poses
@@ -337,12 +358,15 @@ class PoseDatabase:
     def build(cls, model, actor, poses: PoseSet | torch.Tensor | None = None, size: int = 50_000, seed: int = 0,
               device: str | torch.device = "cpu", frame: str = "view", index: str = "hnsw",
               bvh: Sequence[str | os.PathLike] = (), min_distance: float = 0.01, library_seconds: float = 180.0,
-              chunk: int = 8192, progress: bool = True) -> "PoseDatabase":
+              chunk: int = 8192, progress: bool = True, mocap: bool = True,
+              exclude_subjects: Sequence[int] = ()) -> "PoseDatabase":
         """Build the database of ``actor`` (its rest_vertices (P, 3)).
 
         ``poses``: a ready pose set (PoseSet, or poses (N, 31) used as given, no
         thinning); default: :func:`candidate_poses` from the motion library (take 1,
-        ``library_seconds`` per class), ``bvh`` files and the sampler. ``index``: "hnsw"
+        ``library_seconds`` per class), the shipped real-motion pose set (``mocap``; CMU
+        subjects ``exclude_subjects`` left out, see :func:`mocap_pose_set`), ``bvh`` files
+        and the sampler; ``db.config["sources"]`` counts the poses of each. ``index``: "hnsw"
         (default; measured 20x faster lookups than "flat" at recall 0.996-0.999 for k <= 32
         and 50,000 poses, for 1-8 s more build time) or "flat" (exact).
         """
@@ -351,7 +375,9 @@ class PoseDatabase:
         t0 = time.perf_counter()
         if poses is None:
             lib = library_poses(1, library_seconds, seed, model)
-            extra = bvh_poses(bvh, model) if bvh else None
+            extras = [p for p in (mocap_pose_set(exclude_subjects) if mocap else None,
+                                  bvh_poses(bvh, model) if bvh else None) if p is not None]
+            extra = PoseSet(*(torch.cat(t) for t in zip(*extras))) if extras else None
             poses = candidate_poses(model, size, seed, frame, lib, extra, min_distance, progress=progress)
         elif isinstance(poses, torch.Tensor):
             n = poses.shape[0]
@@ -360,7 +386,9 @@ class PoseDatabase:
         db = cls.from_poses(model, actor, poses, device=device, frame=frame, index=index, chunk=chunk,
                             progress=progress)
         db.config.update(size=int(size), seed=int(seed), min_distance=float(min_distance),
-                         library_seconds=float(library_seconds), bvh=[str(p) for p in bvh],
+                         library_seconds=float(library_seconds), bvh=[str(p) for p in bvh], mocap=bool(mocap),
+                         exclude_subjects=[int(x) for x in exclude_subjects],
+                         sources=source_counts(db.source),
                          pose_set_s=round(t1 - t0, 3), features_s=round(time.perf_counter() - t1, 3))
         return db
 
@@ -449,7 +477,8 @@ class PoseDatabase:
     @classmethod
     def load(cls, path: str | os.PathLike, model, actor) -> "PoseDatabase":
         """Load a database file, refusing one made for another actor, model or feature version."""
-        a = load_npz_checked(path, {"poses": 2, "features": 2, "format_version": 0}, what="pose database")
+        a = load_npz_checked(path, _DB_NDIM, what="pose database")
+        _check_db_arrays(path, a, model)
         if int(a["format_version"]) != DB_FORMAT_VERSION:
             raise DataFileError(path, f"pose database format {int(a['format_version'])}, "
                                       f"this torchtrack reads {DB_FORMAT_VERSION}")
@@ -470,9 +499,9 @@ class PoseDatabase:
         t = lambda k: torch.from_numpy(a[k].copy())  # noqa: E731
         db = cls(t("poses"), t("features"), t("origins"), t("frame_yaw"), t("lift"), t("source"), t("vertex_ids"),
                  t("weights"), t("rest_root"), name, checksum, str(a["model_checksum"]), str(a["frame"]),
-                 str(a["index_kind"]), json.loads(str(a["config_json"])))
+                 str(a["index_kind"]), _db_config(path, a))
         if "index_bytes" in a:
-            db.index = FeatureIndex.from_bytes(a["index_bytes"], db.index_kind)
+            db.index = _index_from_bytes(path, a["index_bytes"], db.index_kind, db.size)
         else:
             db.index = FeatureIndex.build(db.features, db.index_kind)
         version = int(a["descriptor_version"]) if "descriptor_version" in a else 0
@@ -484,7 +513,7 @@ class PoseDatabase:
             db.descriptors, db.desc_vertex_ids = t("descriptors"), t("desc_vertex_ids")
             db.desc_mean, db.desc_basis = t("desc_mean"), t("desc_basis")
             if "desc_index_bytes" in a:
-                db.desc_index = FeatureIndex.from_bytes(a["desc_index_bytes"], db.index_kind)
+                db.desc_index = _index_from_bytes(path, a["desc_index_bytes"], db.index_kind, db.size)
             else:
                 db.desc_index = FeatureIndex.build(db._project(dd.dequantise(db.descriptors)), db.index_kind)
         return db
@@ -586,3 +615,71 @@ def _merge_variants(idx: torch.Tensor, dist: torch.Tensor, var: torch.Tensor, k:
     key = dup.to(torch.float32) * 1e9 + torch.arange(C, dtype=torch.float32)
     sel = torch.argsort(key, dim=1, stable=True)[:, :k]
     return tuple(torch.gather(t, 1, sel) for t in (idx, dist, var))
+
+
+# ------------------------------------------------------------------ file validation
+#: Arrays of a database file and their number of dimensions.
+_DB_NDIM = {"format_version": 0, "feature_version": 0, "poses": 2, "features": 2, "origins": 2, "frame_yaw": 1,
+            "lift": 1, "source": 1, "vertex_ids": 1, "weights": 1, "rest_root": 1, "actor_name": 0,
+            "actor_checksum": 0, "model_checksum": 0, "frame": 0, "index_kind": 0, "config_json": 0}
+_DB_TEXT = ("actor_name", "actor_checksum", "model_checksum", "frame", "index_kind", "config_json")
+#: Per-pose arrays: trailing shape (None: any) and whether floats (else integers).
+_DB_ROWS = {"poses": ((sk.NUM_DOF,), True), "features": ((None,), True), "origins": ((3,), True),
+            "frame_yaw": ((), True), "lift": ((), True), "source": ((), False), "descriptors": ((None,), False)}
+
+
+def _check_db_arrays(path, a: dict, model) -> None:
+    """Clear errors for a database file's arrays: text fields, dtypes, one row per pose in
+    every per-pose array, finite values, feature vertices inside the body model."""
+    for key in _DB_TEXT:
+        if a[key].dtype.kind != "U":
+            raise DataFileError(path, f"pose database field {key!r} must be text, got dtype {a[key].dtype}")
+    for key in ("format_version", "feature_version", "descriptor_version"):
+        if key in a and not np.issubdtype(a[key].dtype, np.integer):
+            raise DataFileError(path, f"pose database {key} has dtype {a[key].dtype}, expected an integer")
+    n = a["poses"].shape[0]
+    if n == 0:
+        raise DataFileError(path, "pose database holds no poses")
+    for key, (tail, is_float) in _DB_ROWS.items():
+        if key not in a:
+            continue
+        x = a[key]
+        ok_type = np.issubdtype(x.dtype, np.floating if is_float else np.integer)
+        shape_ok = x.ndim == 1 + len(tail) and x.shape[0] == n and all(t is None or t == s
+                                                                        for t, s in zip(tail, x.shape[1:]))
+        if not ok_type or not shape_ok:
+            want = "(" + ", ".join(["N"] + ["D" if t is None else str(t) for t in tail]) + ")"
+            raise DataFileError(path, f"pose database {key} is {x.dtype} {x.shape}, expected "
+                                      f"{'float' if is_float else 'integer'} {want} with N = {n} poses")
+        if is_float and not np.isfinite(x).all():
+            raise DataFileError(path, f"pose database {key} holds {int((~np.isfinite(x)).sum())} NaN/inf values")
+    ids, nv = a["vertex_ids"], getattr(model, "num_vertices", None)
+    if (not np.issubdtype(ids.dtype, np.integer) or ids.min(initial=0) < 0
+            or (nv is not None and ids.max(initial=0) >= nv)):
+        raise DataFileError(path, f"pose database vertex_ids must be vertex indices of the body model (< {nv})")
+    for key, size in (("weights", ids.shape[0]), ("rest_root", 3)):
+        x = a[key]
+        if x.shape != (size,) or not np.issubdtype(x.dtype, np.floating) or not np.isfinite(x).all():
+            raise DataFileError(path, f"pose database {key} must be finite floats ({size},), got {x.dtype} {x.shape}")
+
+
+def _db_config(path, a: dict) -> dict:
+    try:
+        config = json.loads(str(a["config_json"]))
+    except json.JSONDecodeError as exc:
+        raise DataFileError(path, f"pose database config_json is not valid JSON ({exc})") from None
+    if not isinstance(config, dict):
+        raise DataFileError(path, "pose database config_json must hold a JSON object")
+    return config
+
+
+def _index_from_bytes(path, data: np.ndarray, kind: str, size: int) -> FeatureIndex:
+    """A stored faiss index, checked to hold one entry per pose."""
+    try:
+        index = FeatureIndex.from_bytes(data, kind)
+    except Exception as exc:  # faiss raises RuntimeError (and others) for corrupt bytes
+        raise DataFileError(path, f"pose database holds a corrupt {kind} index ({type(exc).__name__}: {exc})") from None
+    if index.size != size:
+        raise DataFileError(path, f"pose database {kind} index holds {index.size} entries for {size} poses")
+    return index
+
