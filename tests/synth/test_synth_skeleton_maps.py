@@ -146,15 +146,18 @@ def bone_angles(body_model, data, smap, res):
     rest = body_model.rest_joints(body_model.template[None])[0].double().numpy()
     unit = lambda x: x / np.linalg.norm(x, axis=-1, keepdims=True)
     rel = {(a, b): d for a, b, d in smap.rest_directions}
+    hips = pos[:, ix["thigh_l"]] - pos[:, ix["thigh_r"]]
+    heading = Rotation.from_euler("z", np.arctan2(hips[:, 1], hips[:, 0])[:, None])  # per frame
     out = []
     for a, b in LIMB_BONES:
         src = unit(pos[:, ix[b]] - pos[:, ix[a]])
         j = sk.JOINT_NAMES.index
-        if (a, b) in smap.relative_bones:  # our rest direction turned like the source's from its rest
-            r0 = unit(np.asarray(rel[(a, b)])) if (a, b) in rel else unit(
+        if (a, b) in smap.relative_bones:  # our rest direction turned like the source's from its rest,
+            r0 = unit(np.asarray(rel[(a, b)])) if (a, b) in rel else unit(  # both faced the frame's heading
                 (bvh.rest_positions(data)[ix[b]] - bvh.rest_positions(data)[ix[a]]) @ YUP)
             ours0 = unit(rest[j(b)] - rest[j(a)])
-            src = np.stack([Rotation.align_vectors([d], [r0])[0].apply(ours0) for d in src])
+            src = np.stack([Rotation.align_vectors([d], [h.apply(r0)])[0].apply(h.apply(ours0))
+                            for d, h in zip(src, heading)])
         ours = unit(joints[:, j(b)] - joints[:, j(a)])
         out.append(np.degrees(np.arccos(np.clip((src * ours).sum(-1), -1, 1))))
     return np.stack(out, 1)

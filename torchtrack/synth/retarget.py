@@ -223,8 +223,13 @@ def build_targets(bvh: BvhData, rmap: ResolvedMap, rest_joints: torch.Tensor, fp
     dirs = _unit(pos[:, b[:, 1]] - pos[:, b[:, 0]])
     rel = rmap.relative.numpy()
     if rel.any():
+        # Rest directions are turned to each frame's heading first: the smallest rotation from a
+        # forward-facing rest direction would otherwise carry the rest lean (or the foot's forward
+        # direction) unchanged into a body that has turned around.
+        Rz = _yaw_matrices(_headings(pos, rmap))                               # (T, 3, 3)
+        turn = lambda v: np.einsum("tij,bj->tbi", Rz, v)
         our_rest = _unit(ours[b[rel, 1]] - ours[b[rel, 0]])
-        dirs[:, rel] = _rotate_like(rest.directions[rel], dirs[:, rel], our_rest)
+        dirs[:, rel] = _rotate_like(turn(rest.directions[rel]), dirs[:, rel], turn(our_rest))
     dirs[:, ~keep] = 0.0
     f64 = lambda a: None if a is None else torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float64)
     targets = Targets(f64(pos), f64(dirs), f64(head), f64(_source_lift(pos, rest.heights * scale, rmap)))
@@ -249,6 +254,23 @@ def _heading(positions: np.ndarray, rmap: ResolvedMap) -> float:
     return 0.0
 
 
+def _headings(positions: np.ndarray, rmap: ResolvedMap) -> np.ndarray:
+    """Yaw (T,) radians of the left-minus-right hip (or shoulder) vector of every frame; 0 faces -Y."""
+    ours = rmap.ours.tolist()
+    for left, right in (("thigh_l", "thigh_r"), ("upperarm_l", "upperarm_r")):
+        a, b = sk.JOINT_NAMES.index(left), sk.JOINT_NAMES.index(right)
+        if a in ours and b in ours:
+            v = positions[:, ours.index(a)] - positions[:, ours.index(b)]
+            return np.arctan2(v[:, 1], v[:, 0])
+    return np.zeros(positions.shape[0])
+
+
+def _yaw_matrices(yaw: np.ndarray) -> np.ndarray:
+    """Rotations (T, 3, 3) about +Z by yaw (T,)."""
+    c, s, z, o = np.cos(yaw), np.sin(yaw), np.zeros_like(yaw), np.ones_like(yaw)
+    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
+
+
 def _source_lift(pos: np.ndarray, heights: np.ndarray, rmap: ResolvedMap) -> np.ndarray:
     """Height (T,) of the source's lowest foot joint (relative to its rest height, heights (M,)) above its 5 % level."""
     feet = _indices(rmap, "foot_", "ball_")
@@ -259,7 +281,8 @@ def _source_lift(pos: np.ndarray, heights: np.ndarray, rmap: ResolvedMap) -> np.
 
 
 def _rotate_like(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """Turn unit vectors c (B, 3) by the smallest rotations taking unit a (B, 3) to unit b (T, B, 3)."""
+    """Turn unit vectors c by the smallest rotations taking unit a to unit b (T, B, 3); a and c are
+    (B, 3) or (T, B, 3)."""
     a = np.broadcast_to(a, b.shape)
     c = np.broadcast_to(c, b.shape)
     v = np.cross(a, b)

@@ -69,7 +69,8 @@ class SkeletonMap:
     settles redundancies such as pelvis pitch against spine flexion;
     relative_bones: bones whose direction is transferred *relative to the rest poses*
     (our rest direction turned by the rotation that takes the source's rest direction to
-    its current one), for bones whose rest directions differ by skeleton design (the
+    its current one, both rest directions first turned to the frame's heading, the yaw of
+    the source's hip line), for bones whose rest directions differ by skeleton design (the
     spine's curve, the feet) while both rest poses mean the same posture; the other
     bones copy the source's absolute direction (limbs, whose rest poses differ: A-pose
     against arms down or T-pose);
