@@ -11,9 +11,17 @@ Sections (each a row group in the table and a key in bench/shape.json):
   perturbed     calibration poses perturbed by up to 20 deg at shoulders, elbows, hips, knees
   single_view   the front view only
   four_views    yaw 0, 90, 180, 270 degrees
+  feet_cut      front + back with the camera pitched up so that the bottom image border passes
+                through 15% of the actor's height where it stands (mid-shin): feet and ankles
+                out of frame; error and its difference from two_view (target <= +1 mm)
+  head_cut      pitched down so that the top border passes through 86% of the height (below
+                the chin): the head out of frame (heads are excluded from the error anyway)
   adam          the plain-PyTorch baseline: autograd + Adam on a symmetric point-to-point
                 chamfer loss (torch.cdist, subsampled points), error at our wall time and at
                 convergence
+
+With --no-floor-prior every fit runs without the floor-contact prior (the floor unknown,
+as with a camera of unknown pose and no floor in view).
 
 Run: python scripts/bench_shape.py [--threads 1] [--actors M1 F1] [--sections two_view floor] [--quick]
 (about 10 minutes on the shared 2-core machine, most of it the 90 s Adam baseline per actor)
@@ -26,6 +34,7 @@ import math
 import os
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -50,6 +59,23 @@ PERTURBED_DOFS = ("shoulder_l_flex", "shoulder_l_abduct", "shoulder_r_flex", "sh
 # ---------------------------------------------------------------------------- data
 def benchmark_camera():
     return camera_preset("kinect_v1", look_at(BENCHMARK_EYE, BENCHMARK_TARGET))
+
+
+def cut_camera(height: float, fraction: float, edge: str):
+    """The benchmark camera pitched so that its ``edge`` ("bottom" or "top") image border passes
+    through z = fraction * height at the actor's position (y = 0): the rest of the body beyond
+    that border is out of frame. The ray through image row v has elevation
+    pitch - atan((v - cy) / fy); the border rows are -0.5 and H - 0.5."""
+    cam = benchmark_camera()
+    row = cam.height - 0.5 if edge == "bottom" else -0.5
+    eye = BENCHMARK_EYE
+    distance = BENCHMARK_TARGET[1] - eye[1]
+    pitch = math.atan2(fraction * height - eye[2], distance) + math.atan((row - cam.cy) / cam.fy)
+    target = (eye[0], BENCHMARK_TARGET[1], eye[2] + distance * math.tan(pitch))
+    return camera_preset("kinect_v1", look_at(eye, target))
+
+
+CUTS = {"feet_cut": (0.15, "bottom"), "head_cut": (0.86, "top")}
 
 
 def calibration_frame(model, rest: torch.Tensor, yaw: float, camera, seed: int, perturb_deg: float = 0.0,
@@ -168,7 +194,7 @@ def adam_baseline(model, frames, camera, views, gt_rest: torch.Tensor, our_time_
 
 
 # ---------------------------------------------------------------------------- main
-SECTIONS = ("two_view", "floor", "perturbed", "single_view", "four_views", "adam")
+SECTIONS = ("two_view", "floor", "perturbed", "single_view", "four_views", "feet_cut", "head_cut", "adam")
 
 
 def main(argv=None) -> int:
@@ -180,6 +206,8 @@ def main(argv=None) -> int:
     ap.add_argument("--adam-iterations", type=int, default=2000)
     ap.add_argument("--adam-seconds", type=float, default=90.0)
     ap.add_argument("--quick", action="store_true", help="two actors, a 20 s baseline (a smoke run)")
+    ap.add_argument("--no-floor-prior", action="store_true",
+                    help="fit without the floor-contact prior (floor_weight 0), as with the floor unknown")
     ap.add_argument("--out", default=None, help="JSON path (default bench/shape.json)")
     args = ap.parse_args(argv)
     if args.quick:
@@ -189,6 +217,8 @@ def main(argv=None) -> int:
     model = BodyModel.load(num_components=13)
     cam = benchmark_camera()
     config = FitConfig(check=False, threads=args.threads)
+    if args.no_floor_prior:
+        config = replace(config, floor_weight=0.0)
     impl = shape_error(model, model.template, model.template)[1]
     rows, results = [], {s: {} for s in args.sections}
     for ai, actor in enumerate(args.actors):
@@ -197,7 +227,7 @@ def main(argv=None) -> int:
         front_back = [calibration_frame(model, gt, 0.0, cam, seed),
                       calibration_frame(model, gt, math.pi, cam, seed + 1)]
         base = None
-        if "two_view" in args.sections or "adam" in args.sections:
+        if {"two_view", "adam", *CUTS} & set(args.sections):
             base = run_fit(model, front_back, cam, ["front", "back"], config, gt)
             if "two_view" in args.sections:
                 results["two_view"][actor] = base
@@ -214,6 +244,15 @@ def main(argv=None) -> int:
             yaws = [0.0, math.pi / 2, math.pi, 3 * math.pi / 2]
             frames = [calibration_frame(model, gt, y, cam, seed + i) for i, y in enumerate(yaws)]
             results["four_views"][actor] = run_fit(model, frames, cam, yaws, config, gt)
+        height = float(gt[:, 2].max() - gt[:, 2].min())
+        for sec, (fraction, edge) in CUTS.items():
+            if sec in args.sections:
+                cam_cut = cut_camera(height, fraction, edge)
+                frames = [calibration_frame(model, gt, 0.0, cam_cut, seed),
+                          calibration_frame(model, gt, math.pi, cam_cut, seed + 1)]
+                rec = run_fit(model, frames, cam_cut, ["front", "back"], config, gt)
+                rec["delta_vs_two_view_mm"] = rec["v2v_error_mm"] - base["v2v_error_mm"]
+                results[sec][actor] = rec
         if "adam" in args.sections:
             results["adam"][actor] = adam_baseline(model, front_back, cam, ["front", "back"], gt,
                                                    base["fit_time_s"], iterations=args.adam_iterations,
@@ -231,13 +270,16 @@ def main(argv=None) -> int:
         recs = list(results[sec].values())
         keys = [k for k in recs[0] if isinstance(recs[0][k], (int, float)) and not isinstance(recs[0][k], bool)]
         summary[sec] = {f"mean_{k}": sum(r[k] for r in recs) / len(recs) for k in keys}
+        if sec in CUTS:
+            summary[sec]["max_delta_vs_two_view_mm"] = max(r["delta_vs_two_view_mm"] for r in recs)
         rows.append({"section": sec, "actor": "mean", **summary[sec]})
     if "two_view" in summary:
         for sec in ("perturbed", "single_view", "four_views"):
             if sec in summary:
                 summary[sec]["delta_vs_two_view_mm"] = (summary[sec]["mean_v2v_error_mm"]
                                                         - summary["two_view"]["mean_v2v_error_mm"])
-    cols = ["section", "actor", "v2v_error_mm", "mean_v2v_error_mm", "fit_time_s", "mean_fit_time_s",
+    cols = ["section", "actor", "v2v_error_mm", "mean_v2v_error_mm", "delta_vs_two_view_mm",
+            "mean_delta_vs_two_view_mm", "fit_time_s", "mean_fit_time_s",
             "mean_cpu_time_s", "residual_p97_mm", "error_at_our_time_mm", "mean_error_at_our_time_mm",
             "final_error_mm", "mean_final_error_mm", "mean_final_time_s"]
     cols = [c for c in cols if any(c in r for r in rows)]
@@ -246,8 +288,10 @@ def main(argv=None) -> int:
     doc = {"actors": list(args.actors), "camera": "kinect_v1 640x480 at (0, -2.6, 1.0) looking +Y, room, "
                                                    "KinectV1Noise()", "shape_error": impl,
            "threads": args.threads, "loadavg_before": load_before, "loadavg_after": os.getloadavg(),
+           "floor_prior": not args.no_floor_prior,
+           "cuts": {sec: {"height_fraction": f, "border": e} for sec, (f, e) in CUTS.items()},
            "targets": {"two_view_mean_v2v_error_mm": 8.0, "paper_two_view_mm": 10.1, "fit_time_s": 5.0,
-                       "robustness_delta_mm": 3.0},
+                       "robustness_delta_mm": 3.0, "cut_delta_mm": 1.0},
            "summary": summary, "per_actor": results}
     path = write_json("shape", doc, args.out)
     print(f"\nwrote {path}")

@@ -8,6 +8,14 @@ by three corner vertices and barycentric weights, so that noise-free depth of th
 true body has exactly zero residual (pairing with the closest vertex instead would
 leave a bias of about curvature x spacing^2 / 2, i.e. ~1 mm on an arm).
 
+Image borders and the sensor's depth range are *unobserved, not empty*: a visible model
+point that projects outside the image (or within a few pixels of its border), or whose
+depth lies beyond the range the data was gated to, has no data by construction, so it
+gets no mesh -> cloud pair (:func:`observed_vertices`, the ``observed`` argument of
+:func:`find_pairs`); pairing it with the nearest cloud point would pull the body into
+the frame and shorten it (a 1.9 m body with the feet cut off was fitted 6 cm short).
+Cloud -> mesh pairs are kept: every data point was observed.
+
 All pairs of one frame live in one :class:`Pairs` record: a vertex pair is a
 degenerate triangle (v, v, v) with weights (1, 0, 0).
 
@@ -29,7 +37,8 @@ from scipy.spatial import cKDTree
 from ..sensor.camera import PinholeCamera
 from ..sensor.render import render_depth
 
-__all__ = ["Pairs", "CloudIndex", "VisibleSurface", "vertex_face_table", "visible_surface", "visible_vertices",
+__all__ = ["Pairs", "CloudIndex", "VisibleSurface", "DepthRange", "vertex_face_table", "visible_surface",
+           "visible_vertices", "observed_vertices",
            "closest_point_on_triangle", "mesh_to_cloud", "cloud_to_mesh", "pixel_faces", "find_pairs",
            "concat_pairs", "plane_pairs"]
 
@@ -130,6 +139,34 @@ def visible_surface(vertices: torch.Tensor, normals: torch.Tensor, faces: torch.
             cos = (to_cam * normals.detach()).sum(-1) / to_cam.norm(dim=-1).clamp_min(1e-9)
             vis = vis & (cos > min_cos)
     return VisibleSurface(vis, r.face_index[0], cam)
+
+
+class DepthRange(NamedTuple):
+    """The camera-z interval [near, far] (metres) in which the data can have points: the range
+    gate of the segmentation (``segment_foreground``'s min_depth / max_depth)."""
+
+    near: float
+    far: float
+
+
+def observed_vertices(vertices: torch.Tensor, camera: PinholeCamera, *, border_px: float = 0.0,
+                      depth_range: DepthRange | None = None, range_margin: float = 0.0) -> torch.Tensor:
+    """Vertices (..., P) bool of vertices (..., P, 3) (world frame) inside the volume the camera
+    observes: projecting at least ``border_px`` pixels inside the image (pixel centres at
+    integers, the image spans [-0.5, W - 0.5)) and, with ``depth_range``, with a camera depth
+    at least ``range_margin`` inside [near, far]. Occlusion is not tested here.
+
+    The margins keep pairs away from where the data is truncated: a vertex just inside the
+    border has its closest data point cut off on one side, and near the range limits the
+    depth noise (~3 cm at 4.5 m on a Kinect v1) straddles the gate.
+    """
+    proj = camera.project(vertices.detach())
+    u, v, z = proj.pixels[..., 0], proj.pixels[..., 1], proj.depth
+    b = border_px - 0.5
+    ok = (z > 0) & (u >= b) & (u <= camera.width - 1 - b) & (v >= b) & (v <= camera.height - 1 - b)
+    if depth_range is not None:
+        ok = ok & (z >= depth_range.near + range_margin) & (z <= depth_range.far - range_margin)
+    return ok
 
 
 def visible_vertices(vertices: torch.Tensor, normals: torch.Tensor, faces: torch.Tensor,
@@ -254,7 +291,7 @@ def find_pairs(vertices: torch.Tensor, surface: VisibleSurface | torch.Tensor, f
                face_table: torch.Tensor, cloud: CloudIndex, *, num_mesh: int | None = None,
                num_cloud: int | None = None, max_distance: float = float("inf"), tau: float = 0.015,
                mesh_weight: float = 1.0, cloud_weight: float = 1.0, trim: float | None = None,
-               generator: torch.Generator | None = None) -> Pairs:
+               observed: torch.Tensor | None = None, generator: torch.Generator | None = None) -> Pairs:
     """Both-way closest-point pairs of one frame (Eq. 5), optionally subsampled.
 
     vertices (P, 3) posed mesh; surface: its :class:`VisibleSurface` (or just the visible
@@ -267,14 +304,17 @@ def find_pairs(vertices: torch.Tensor, surface: VisibleSurface | torch.Tensor, f
     leg, sit far beyond the median); pairs farther apart than ``tau`` use the
     point-to-point distance, the others point-to-plane (Eq. 4). Each direction's weights are ``1 / count`` times
     its direction weight, so the energy is a mean squared distance per direction and
-    does not scale with the sampling level.
+    does not scale with the sampling level. ``observed`` (P,) bool (see
+    :func:`observed_vertices`) restricts the mesh -> cloud vertices to those where data
+    could be (the cloud -> mesh candidates stay all visible vertices).
     """
     dev = vertices.device
     visible = surface.visible if isinstance(surface, VisibleSurface) else surface
     vis_ids = visible.nonzero().squeeze(1)
     if vis_ids.numel() == 0 or len(cloud) == 0:
         raise ValueError("no visible vertices or an empty cloud: nothing to pair")
-    m_ids = vis_ids[_sample(vis_ids.numel(), num_mesh if mesh_weight > 0 else 0, generator, dev)]
+    src_ids = vis_ids if observed is None else (visible & observed.to(visible.device)).nonzero().squeeze(1)
+    m_ids = src_ids[_sample(src_ids.numel(), num_mesh if mesh_weight > 0 else 0, generator, dev)]
     t_m, d_m = mesh_to_cloud(vertices, m_ids, cloud)
     c_ids = _sample(len(cloud), num_cloud, generator, dev)
     pts = cloud.points[c_ids].to(vertices)

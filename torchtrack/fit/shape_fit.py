@@ -9,15 +9,19 @@ Pipeline of :func:`fit_shape`:
    segmentation found (+Z up along its normal, floor at z = 0), or, without a visible
    floor, is taken to be *level* at the origin looking along +Y (image down = world -Z),
    so that the body model's "+Z up, facing -Y" applies; camera-frame clouds are
-   re-expressed in that frame.
+   re-expressed in that frame. A depth frame also records the depth range its
+   segmentation kept (the sensor's range limits).
 2. **Initialisation**: zero shape; the calibration pose (front or back, or any yaw),
    with the yaw turned to face the camera, translated so that the centroid of the
-   rendered mesh (same camera and image borders, so a body cut off by the image
-   border is handled alike) sits at the cloud centroid. Unknown
+   rendered mesh (same camera, image borders and depth range, so a body cut off by
+   the image border is handled alike) sits at the cloud centroid. Unknown
    views are guessed by a short coarse fit from front and back; the lower energy wins.
 3. **ICP, multiscale**: per round the visible vertices are re-evaluated (z-buffer of
    the posed mesh + normal-facing test), both-way closest-point pairs are drawn
-   (few at the first levels, all at the last), and a few Levenberg-Marquardt
+   (few at the first levels, all at the last; the mesh -> cloud ones only from vertices
+   where data could be: inside the image by ``border_margin_px`` and inside the depth
+   range by ``range_margin``, as borders and range limits are unobserved, not empty, and
+   must not pull the body into the frame), and a few Levenberg-Marquardt
    iterations (:func:`~.solver.lm_solve`) update [phi, chi_1..chi_K] jointly.
 4. **Result**: :class:`FitResult` with shape, poses, per-iteration energies and times,
    residual statistics over all cloud points, and a plausibility verdict; with
@@ -26,6 +30,7 @@ Pipeline of :func:`fit_shape`:
 
 from __future__ import annotations
 
+import inspect
 import logging
 import math
 import time
@@ -39,12 +44,12 @@ from ..body import Actor, BodyModel, poses as named_poses, skeleton as sk
 from ..errors import TorchtrackError
 from ..runtime import torch_threads
 from ..sensor.camera import PinholeCamera, look_at
-from .correspondences import (CloudIndex, Pairs, cloud_to_mesh, concat_pairs, find_pairs, pixel_faces,
-                              plane_pairs, vertex_face_table, visible_surface)
+from .correspondences import (CloudIndex, DepthRange, Pairs, cloud_to_mesh, concat_pairs, find_pairs,
+                              observed_vertices, pixel_faces, plane_pairs, vertex_face_table, visible_surface)
 from .solver import BodyState, SolverSettings, lm_solve, pose_gauss_newton, posed
 
 __all__ = ["Level", "FitConfig", "FrameCloud", "FitResult", "fit_shape", "frame_cloud", "level_camera",
-           "floor_camera_pose", "front_yaw", "initial_pose", "foot_vertices", "fit_pose", "DEFAULT_LEVELS"]
+           "floor_camera_pose", "segment_range", "front_yaw", "initial_pose", "foot_vertices", "fit_pose", "DEFAULT_LEVELS"]
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +72,7 @@ class Level:
     components: int | None = None
     trim: float | None = None
     mesh_weight: float | None = None
+    tau: float | None = None
 
 
 # Coarse to fine: few pairs, wide robust cost and shape-plus-pose moves first; then more
@@ -108,6 +114,12 @@ class FitConfig:
     floor_margin: float = 0.01
     floor_weight: float = 0.5
     floor_contact_vertices: int = 20
+    # Model points projecting outside the image or within this many pixels (of the input
+    # frame's resolution) of its border get no mesh -> cloud pair: the data there is cut off.
+    border_margin_px: float = 3.0
+    # ... nor those within this distance (metres, camera z) of the segmentation's depth
+    # range limits or beyond them (the depth noise straddles the range gate).
+    range_margin: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -115,7 +127,8 @@ class FrameCloud:
     """One frame's target: points (N, 3) world frame, its camera (with extrinsics), the
     pixel (row, col) of every point (N, 2) long, or None for cloud input; the floor the
     segmentation removed (world frame: floor_normal (3,) . X = floor_offset) or None, and
-    the band above it (metres) in which points were removed with it."""
+    the band above it (metres) in which points were removed with it; depth_range: the
+    camera-z range the segmentation kept (None for cloud input: unknown)."""
 
     points: torch.Tensor
     camera: PinholeCamera
@@ -123,6 +136,7 @@ class FrameCloud:
     floor_normal: torch.Tensor | None = None
     floor_offset: float = 0.0
     floor_band: float = 0.0
+    depth_range: DepthRange | None = None
 
 
 @dataclass
@@ -211,7 +225,7 @@ def frame_cloud(frame, camera: PinholeCamera | None, index: int = 0, segment_kwa
         if floor and not camera.has_extrinsics:
             world_cam = camera.with_extrinsics(floor_camera_pose(floor[0]))
         pts = world_cam.camera_to_world(seg.points.to(torch.float32))
-        cloud = FrameCloud(pts, world_cam, seg.mask.nonzero())
+        cloud = FrameCloud(pts, world_cam, seg.mask.nonzero(), depth_range=segment_range(kw))
         if floor:
             # the segmentation removed points within max(plane_tol, plane_tol_rel z^2) of the floor
             z = float(seg.points[:, 2].max()) if seg.points.numel() else 0.0
@@ -223,6 +237,17 @@ def frame_cloud(frame, camera: PinholeCamera | None, index: int = 0, segment_kwa
                               f"got shape {tuple(t.shape)}")
     _check_cloud(cloud.points, index, min_points)
     return cloud
+
+
+def segment_range(segment_kwargs: dict | None = None) -> DepthRange:
+    """The depth range :func:`~torchtrack.sensor.segment.segment_foreground` keeps with these
+    keyword arguments (its own defaults for those not given)."""
+    from ..sensor.segment import segment_foreground
+
+    params = inspect.signature(segment_foreground).parameters
+    kw = segment_kwargs or {}
+    return DepthRange(float(kw.get("min_depth", params["min_depth"].default)),
+                      float(kw.get("max_depth", params["max_depth"].default)))
 
 
 def floor_camera_pose(floor) -> torch.Tensor:
@@ -294,9 +319,10 @@ def initial_pose(model: BodyModel, cloud: FrameCloud, yaw: float, shape: torch.T
     """Calibration pose (1, 31) with root yaw ``yaw``, translated onto the cloud.
 
     The translation matches the centroid of the cloud with the centroid of the *rendered*
-    depth of the posed mesh (same camera, same image borders, same sampling density; a
-    vertex centroid would sit ~10 cm too high because head and hands carry many small
-    triangles), iterated because the rendered part changes with the translation.
+    depth of the posed mesh (same camera, same image borders, same depth range, same
+    sampling density; a vertex centroid would sit ~10 cm too high because head and hands
+    carry many small triangles), iterated because the rendered part changes with the
+    translation.
     """
     from ..sensor.render import render_depth
 
@@ -314,6 +340,8 @@ def initial_pose(model: BodyModel, cloud: FrameCloud, yaw: float, shape: torch.T
         out = model(shape, pose, normals=False)
         depth = render_depth(out.vertices, model.faces, cam, visibility=False).depth[0]
         mask = depth > 0
+        if cloud.depth_range is not None:  # the segmentation's range gate cut the data alike
+            mask &= (depth >= cloud.depth_range.near) & (depth <= cloud.depth_range.far)
         if int(mask.sum()) < 10:
             break
         pose[0, :3] += target - cam.backproject_world(depth)[mask].mean(0)
@@ -351,8 +379,10 @@ def _frame_pairs(model, vertices, normals, cloud: FrameCloud, index: CloudIndex,
                  config: FitConfig, table, gen, feet) -> Pairs:
     """Pairs of one frame for one ICP round: visibility, both-way closest points, floor contact.
 
-    With a known floor, vertices inside the band the segmentation removed have no data by
-    construction and are left out of the mesh -> cloud term; instead the lowest
+    Vertices outside the observed volume (image border and depth range, with the
+    configured margins) have no data by construction and are left out of the mesh -> cloud
+    term; so, with a known floor, are vertices inside the band the segmentation removed with
+    it, and instead the lowest
     ``floor_contact_vertices`` vertices of each foot are pulled onto the floor plane (the
     person stands on it during calibration).
     """
@@ -364,10 +394,13 @@ def _frame_pairs(model, vertices, normals, cloud: FrameCloud, index: CloudIndex,
         surf = surf._replace(visible=surf.visible & (height > cloud.floor_band + config.floor_margin))
     if int(surf.visible.sum()) < 10:
         raise TorchtrackError("the body left the camera's view during fitting")
+    observed = observed_vertices(vertices, cloud.camera, border_px=config.border_margin_px,
+                                 depth_range=cloud.depth_range, range_margin=config.range_margin)
     pairs = find_pairs(vertices, surf, model.faces, table, index, num_mesh=level.num_mesh,
-                       num_cloud=level.num_cloud, max_distance=level.max_distance, tau=config.solver.tau,
+                       num_cloud=level.num_cloud, max_distance=level.max_distance,
+                       tau=config.solver.tau if level.tau is None else level.tau,
                        mesh_weight=config.mesh_weight if level.mesh_weight is None else level.mesh_weight,
-                       cloud_weight=config.cloud_weight, trim=level.trim,
+                       cloud_weight=config.cloud_weight, trim=level.trim, observed=observed,
                        generator=gen)
     if cloud.floor_normal is None or config.floor_weight <= 0 or feet is None:
         return pairs
