@@ -1,0 +1,56 @@
+"""The real-motion benchmark track: held-out CMU subjects on the five actors, ours vs the baseline.
+
+    python scripts/bench_real_motion.py [--actors M1 M2 M3 F1 F2] [--seconds 4] [--view level]
+                                        [--camera-unknown] [--db-size 20000] [--max-trials N]
+
+Clips: CMU subject 131 (../shared/data/cmu-mocap) and subject 7 (../shared/data/cmu-cc),
+never in a database (the databases are the default mix of procedural motion, the shipped
+mocap pose set without those subjects, and the sampler). See
+:mod:`torchtrack.evaluate.real_motion`. Prints per-clip and per-joint tables and writes
+bench/real_motion.json (or --out).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from torchtrack import bench_report  # noqa: E402
+from torchtrack.evaluate.real_motion import RealMotionConfig, run_real_motion, summary_tables  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--actors", nargs="+", default=list(RealMotionConfig.actors))
+    ap.add_argument("--seconds", type=float, default=RealMotionConfig.seconds)
+    ap.add_argument("--view", default="level")
+    ap.add_argument("--camera-unknown", action="store_true")
+    ap.add_argument("--db-size", type=int, default=RealMotionConfig.db_size)
+    ap.add_argument("--max-trials", type=int, default=None)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--no-mocap", action="store_true", help="databases without the shipped mocap poses (A/B)")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    cfg = RealMotionConfig(actors=tuple(args.actors), seconds=args.seconds, view=args.view,
+                           camera_known=not args.camera_unknown, db_size=args.db_size, max_trials=args.max_trials,
+                           mocap=not args.no_mocap)
+    res = run_real_motion(cfg)
+    clips, joints = summary_tables(res)
+    bench_report.print_table(clips, list(clips[0]))
+    bench_report.print_table(joints, list(joints[0]))
+    path = bench_report.write_json("real_motion" if not args.out else "real_motion", {
+        "config": {k: str(v) if isinstance(v, Path) else v for k, v in vars(cfg).items()},
+        "db_build_s": res.db_build_s, "total_s": res.total_s, "clips": clips, "per_joint": joints,
+        "rows": res.rows}, args.out)
+    print(f"wrote {path} ({res.total_s:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()

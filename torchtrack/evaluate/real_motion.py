@@ -1,0 +1,233 @@
+"""The real-motion benchmark track: real mocap of held-out subjects, split by subject.
+
+The paper protocol (:mod:`.benchmark`) tests the tracker on the motion generator it was
+built from. This track renders *real* human motion of subjects that never enter a pose
+database: CMU subject 131 (``cmu-mocap``: walks and a hop) and CMU subject 7
+(``cmu-cc``: slow and brisk walks, CC_Base rig), each retargeted onto every benchmark
+actor's own skeleton (:func:`torchtrack.synth.retarget.import_bvh`), a window of
+``seconds`` re-centred horizontally so that the subject stays in view, rendered with
+Kinect v1 noise in the benchmark room through :func:`torchtrack.synth.dataset.render_clip`,
+seen from one of :data:`.benchmark.CAMERA_VIEWS`. The database of every tracker is the
+default database of :meth:`torchtrack.track.database.PoseDatabase.build` with the test
+subjects excluded (:data:`TEST_SUBJECTS`).
+
+Metrics per clip and tracker: joint error (20 joints, offset-normalised and plain),
+surface error (97 % quantile, every ``surface_every``-th frame), frames reported lost,
+per-joint errors. With ``camera_known=False`` trackers get intrinsics only and their
+outputs are compared through the ``T_cam_from_world`` they report.
+
+Data: ``../shared/data`` (or ``data_root``); a missing folder gives a clear error.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..body import Actor, BodyModel
+from ..errors import TorchtrackError
+from ..sensor.camera import PinholeCamera, transform_points
+from ..sensor.noise import KinectV1Noise
+from ..sensor.scene import default_room
+from .joint_error import joint_tracking_error
+from .surface_error import surface_error_frame
+
+log = logging.getLogger(__name__)
+
+__all__ = ["TEST_SUBJECTS", "RealMotionConfig", "RealClip", "real_motion_clips", "run_real_motion",
+           "summary_tables"]
+
+#: CMU subjects held out of every database: their motion is only ever a test clip.
+TEST_SUBJECTS = (131, 7)
+#: (folder under the data root, file glob) of the test trials.
+TEST_TRIALS = (("cmu-mocap", "131_*.bvh"), ("cmu-cc", "007_*.bvh"))
+
+
+@dataclass(frozen=True)
+class RealMotionConfig:
+    """Settings of the real-motion track (metres, seconds)."""
+
+    actors: tuple[str, ...] = ("M1", "M2", "M3", "F1", "F2")
+    seconds: float = 4.0
+    #: where each window starts in its trial (seconds; trials start standing still)
+    start: float = 1.0
+    fps: float = 30.0
+    preset: str = "kinect_v1_320"
+    view: str = "level"
+    camera_known: bool = True
+    db_size: int = 20_000
+    surface_every: int = 5
+    max_trials: int | None = None
+    data_root: Path | None = None
+    seed: int = 0
+    trackers: tuple[str, ...] = ("personalised", "baseline")
+    #: databases with the shipped mocap pose set (test subjects excluded); False for an A/B
+    mocap: bool = True
+
+
+@dataclass(frozen=True)
+class RealClip:
+    """One test clip: trial name, subject, actor; poses (T, 31) on the actor; joints (T, 51, 3),
+    rotations (T, 51, 3, 3) ground truth; depth (T, H, W) metres; body (T, H, W) bool."""
+
+    trial: str
+    subject: str
+    actor: str
+    poses: torch.Tensor
+    joints: torch.Tensor
+    rotations: torch.Tensor
+    depth: torch.Tensor
+    body: torch.Tensor
+
+
+def _data_root(cfg: RealMotionConfig) -> Path:
+    root = cfg.data_root or Path(__file__).resolve().parents[2].parent / "shared" / "data"
+    if not root.is_dir():
+        raise TorchtrackError(f"{root}: the real-motion benchmark needs the CMU BVH files (cmu-mocap/, cmu-cc/) "
+                              "there; pass data_root / --data")
+    return root
+
+
+def test_trial_files(cfg: RealMotionConfig) -> list[Path]:
+    """The BVH files of the held-out subjects, sorted."""
+    root = _data_root(cfg)
+    files = [p for folder, pattern in TEST_TRIALS for p in sorted((root / folder).glob(pattern))]
+    if not files:
+        raise TorchtrackError(f"{root}: no test trials found ({', '.join(f'{a}/{b}' for a, b in TEST_TRIALS)})")
+    return files[: cfg.max_trials] if cfg.max_trials else files
+
+
+def _window(poses: torch.Tensor, cfg: RealMotionConfig) -> torch.Tensor:
+    """``seconds`` of poses (T, 31) from ``start``, the window's mean horizontal root position at
+    the benchmark spot (the trials walk several metres; the camera sees about 2 m)."""
+    a = int(round(cfg.start * cfg.fps))
+    n = int(round(cfg.seconds * cfg.fps))
+    q = poses[a:a + n].clone() if poses.shape[0] >= a + n else poses[-n:].clone()
+    q[:, :2] -= q[:, :2].mean(0)
+    return q
+
+
+def real_motion_clips(model: BodyModel, cfg: RealMotionConfig, camera: PinholeCamera):
+    """Yield :class:`RealClip` for every test trial and actor."""
+    from ..synth.dataset import posed_joints, render_clip
+    from ..synth.retarget import import_bvh
+
+    for path in test_trial_files(cfg):
+        subject = str(int(path.stem.split("_")[0]))
+        for a in cfg.actors:
+            actor = Actor.benchmark(model, a)
+            imp = import_bvh(path, model, actor.rest_vertices, fps=cfg.fps)
+            q = _window(imp.motion.poses.to(model.template), cfg)
+            with torch.no_grad():
+                joints, rots = posed_joints(model, actor.rest_vertices, q)
+            seed = cfg.seed * 1000 + (hash((path.stem, a)) & 0xFFF)
+            render = render_clip(model, actor, q, camera, noise=KinectV1Noise(), planes=default_room(), seed=seed)
+            yield RealClip(path.stem, subject, a, q, joints, rots, render.depth, render.body_mask)
+
+
+def _databases(model: BodyModel, cfg: RealMotionConfig):
+    """The default database for each actor and for the mean body (the baseline), test subjects out."""
+    from ..track.database import PoseDatabase, PoseSet
+
+    t0 = time.perf_counter()
+    first = PoseDatabase.build(model, Actor.benchmark(model, cfg.actors[0]), size=cfg.db_size, seed=cfg.seed,
+                               progress=False, mocap=cfg.mocap, exclude_subjects=TEST_SUBJECTS)
+    pose_set = PoseSet(first.poses, first.lift, first.source)
+    dbs = {cfg.actors[0]: first}
+    for a in cfg.actors[1:]:
+        dbs[a] = PoseDatabase.from_poses(model, Actor.benchmark(model, a), pose_set, progress=False)
+    dbs["mean"] = PoseDatabase.from_poses(model, Actor.mean(model), pose_set, progress=False)
+    return dbs, time.perf_counter() - t0
+
+
+def _track(kind: str, model, clip: RealClip, db, camera: PinholeCamera, cfg: RealMotionConfig) -> dict:
+    """One tracker over one clip: joint/surface errors (metres), lost frames, fps."""
+    from ..track.tracker import TrackerConfig, create_tracker
+
+    actor = Actor.benchmark(model, clip.actor)
+    given = camera if cfg.camera_known else camera.with_extrinsics(np.eye(4))
+    tracker = create_tracker(kind, model, actor, db, given, TrackerConfig())
+    T = clip.depth.shape[0]
+    joints = torch.zeros(T, 51, 3)
+    surface, lost, step = [], 0, 0.0
+    for t in range(T):
+        t0 = time.perf_counter()
+        r = tracker.step(clip.depth[t])
+        step += time.perf_counter() - t0
+        M = camera.T_world_from_cam @ r.T_cam_from_world.double()  # the tracker's world -> the true one
+        joints[t] = transform_points(M, r.joints.double()).float()
+        lost += int(r.lost)
+        if t % cfg.surface_every == 0:
+            verts = r.vertices if r.vertices is not None else model.pose_rest(
+                tracker.actor.rest_vertices[None], r.pose[None], normals=False).vertices[0]
+            pts = camera.backproject_world(clip.depth[t])[clip.body[t] & (clip.depth[t] > 0)]
+            surface.append(float(surface_error_frame(pts.float(), transform_points(M, verts.double()).float(),
+                                                     model.faces).quantile))
+    err = joint_tracking_error(joints, clip.joints.float(), clip.rotations.float())
+    return {"joint_mm": 1e3 * float(err.mean), "joint_plain_mm": 1e3 * float(err.mean_plain),
+            "surface_p97_mm": 1e3 * float(np.mean(surface)), "lost_frames": lost, "frames": T, "fps": T / step,
+            "per_joint_mm": dict(zip(err.joint_names, (1e3 * err.per_joint).tolist())),
+            "per_frame_joint_mm": (1e3 * err.per_frame).tolist()}
+
+
+@dataclass
+class RealMotionResult:
+    """Rows (one per clip and tracker), the database build time and the total run time (s)."""
+
+    config: RealMotionConfig
+    rows: list[dict] = field(default_factory=list)
+    db_build_s: float = 0.0
+    total_s: float = 0.0
+
+
+def run_real_motion(cfg: RealMotionConfig = RealMotionConfig(), model: BodyModel | None = None,
+                    progress: bool = True) -> RealMotionResult:
+    """Track every held-out clip with every tracker (see the module docstring)."""
+    from tqdm.auto import tqdm
+
+    from .benchmark import BenchmarkConfig
+
+    t_all = time.perf_counter()
+    model = model or BodyModel.load()
+    camera = BenchmarkConfig(preset=cfg.preset, view=cfg.view).camera()
+    dbs, build_s = _databases(model, cfg)
+    out = RealMotionResult(cfg, db_build_s=build_s)
+    clips = list(real_motion_clips(model, cfg, camera))
+    for clip in tqdm(clips, desc="real motion", unit="clip", disable=not progress):
+        for kind in cfg.trackers:
+            db = dbs["mean"] if kind == "baseline" else dbs[clip.actor]
+            row = {"trial": clip.trial, "subject": clip.subject, "actor": clip.actor, "tracker": kind,
+                   **_track(kind, model, clip, db, camera, cfg)}
+            out.rows.append(row)
+            log.info("%s %s %s: joints %.1f mm, surface p97 %.1f mm, lost %d", kind, clip.trial, clip.actor,
+                     row["joint_mm"], row["surface_p97_mm"], row["lost_frames"])
+    out.total_s = time.perf_counter() - t_all
+    return out
+
+
+def summary_tables(result: RealMotionResult) -> tuple[list[dict], list[dict]]:
+    """(per-clip rows: trial, then per tracker joint / surface / lost, mean over actors;
+    per-joint rows: joint, then per tracker the mean error over every clip), millimetres."""
+    rows, trackers = result.rows, result.config.trackers
+    trials = sorted({r["trial"] for r in rows})
+    clips = []
+    for trial in [*trials, "mean"]:
+        sel = rows if trial == "mean" else [r for r in rows if r["trial"] == trial]
+        row = {"trial": trial}
+        for k in trackers:
+            mine = [r for r in sel if r["tracker"] == k]
+            row[f"{k}_joint_mm"] = round(float(np.mean([r["joint_mm"] for r in mine])), 1)
+            row[f"{k}_plain_mm"] = round(float(np.mean([r["joint_plain_mm"] for r in mine])), 1)
+            row[f"{k}_surface_mm"] = round(float(np.mean([r["surface_p97_mm"] for r in mine])), 1)
+            row[f"{k}_lost"] = int(sum(r["lost_frames"] for r in mine))
+        clips.append(row)
+    names = list(rows[0]["per_joint_mm"]) if rows else []
+    joints = [{"joint": j, **{f"{k}_mm": round(float(np.mean([r["per_joint_mm"][j] for r in rows
+                                                              if r["tracker"] == k])), 1) for k in trackers}}
+              for j in names]
+    return clips, joints
