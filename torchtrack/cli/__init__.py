@@ -2,7 +2,8 @@
 ``add_parser(subparsers)`` and ``run(args) -> int``.
 
 Exit codes: 0 success, 1 a failure the message explains (bad input file, no
-person found, ...), 2 bad command-line usage (argparse).
+person found, ...), 2 bad command-line usage (argparse, or a :class:`UsageError`),
+130 interrupted (Ctrl-C; ``track`` keeps what it tracked, see ``--resume``).
 """
 
 from __future__ import annotations
@@ -13,6 +14,12 @@ import logging
 import sys
 
 from ..errors import TorchtrackError
+
+
+
+class UsageError(TorchtrackError):
+    """Options that cannot work together or with the inputs given (exit code 2)."""
+
 
 SUBCOMMANDS = ("synth", "calibrate", "build-db", "track", "benchmark", "demo")
 
@@ -43,6 +50,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
+    except UsageError as exc:
+        print(f"torchtrack {args.command}: usage error: {exc}", file=sys.stderr)
+        return 2
     except TorchtrackError as exc:
         print(f"torchtrack {args.command}: error: {exc}", file=sys.stderr)
         return 1

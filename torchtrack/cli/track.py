@@ -6,30 +6,47 @@ Writes into ``--out``:
   metres, joints_camera (T, 51, 3) metres in the depth camera's frame (OpenCV axes),
   T_cam_from_world (4, 4) in use at the end and T_cam_from_world_per_frame (T, 4, 4)
   (given, or estimated from the depth when camera.json has none), confidence (T,),
-  lost (T,), score (T,) metres, timestamps (T,) seconds, source (T,) strings;
+  lost (T,), score (T,) metres, timestamps (T,) seconds, frames (T,), source (T,) strings,
+  lost_reason (T,) ("" when tracked, else a key of ``track_store.LOST_REASONS``) and
+  lost_problem (T,) (the problem in words, naming the file);
 * ``joints.csv`` (frame, time, confidence, lost, then x/y/z of the 51 joints in metres,
   world, then the same in the camera frame with a ``cam_`` prefix)
   and ``poses.csv`` (frame, time, the 31 DoF by name);
 * ``motion.bvh``: the tracked poses on the tracked body (synth BVH writer);
 * ``meshes/frame_NNNNNN.ply`` every ``--mesh-every`` frames (0 = none);
 * ``overlay.png``: a strip of frames, depth with the projected skeleton (``--video``
-  adds ``overlay.mp4`` of every frame);
-* ``summary.json``: frame count, speed, confidence, lost frames, stage times, the camera
-  pose used and where it came from (``given``, ``floor`` or ``level-fallback``).
+  adds ``overlay.mp4`` of every frame); both drawn at the end from the stored results;
+* ``summary.json``: frame count, speed, confidence, lost frames by reason and the bad
+  input frames, stage times, the camera pose used and where it came from (``given``,
+  ``floor`` or ``level-fallback``);
+* ``run.json`` and ``chunks/``: the results as the run goes (see :mod:`.track_store`).
+
+Bad frames: a frame that cannot be read or used (truncated or corrupt file, wrong bit
+depth or size, NaN/inf, negative, all zero, nothing within 20 m) is recorded as lost with
+its reason and is not shown to the tracker, which carries on with the next frame as if the
+bad one had not been recorded (the results equal a run on the sequence without it); a
+frame with nobody in view is lost too ("no_person"). ``--strict`` stops at the first bad
+input frame instead (exit 1, after writing what was tracked). Exit codes: 0 when frames
+were tracked, 1 when none could be (or a file problem stopped the run), 2 for bad usage,
+130 on Ctrl-C (the results so far are written; ``--resume`` continues).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from ..errors import TorchtrackError
+from ..sensor.input_checks import FrameError
+from . import UsageError
 
 log = logging.getLogger(__name__)
 
@@ -66,17 +83,21 @@ def add_parser(sub) -> None:
     p.add_argument("--threads", type=int, default=1, help="torch threads while tracking (default 1: the "
                                                           "tracker's tensors are small)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--strict", action="store_true", help="stop at the first bad input frame (default: record it "
+                                                          "as lost with its reason and carry on)")
+    p.add_argument("--chunk", type=int, default=50, metavar="N", help="write the results every N frames, each chunk "
+                                                                       "atomically (default 50)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last complete chunk "
+                                                          "(same options); the results equal an uninterrupted run's")
     p.set_defaults(func=run)
 
 
 def _load_inputs(args):
     from ..body import Actor, BodyModel
-    from ..sensor.depth_io import open_sequence
+    from ..sensor.depth_io import open_sequence, read_camera_json
     from ..track.database import PoseDatabase
 
-    from ..sensor.camera import PinholeCamera
-
-    camera = PinholeCamera.load_json(args.camera) if getattr(args, "camera", None) else None
+    camera = read_camera_json(args.camera) if getattr(args, "camera", None) else None
     seq = open_sequence(args.sequence, camera)
     if len(seq) == 0:
         raise TorchtrackError(f"{args.sequence}: the sequence has no frames")
@@ -89,11 +110,37 @@ def _load_inputs(args):
             log.info("the baseline tracks with the mean body; --actor is ignored")
     else:
         if not args.actor:
-            raise TorchtrackError("--actor is required (an .actor.npz from `torchtrack calibrate`, a benchmark "
-                                  "actor name or 'mean')")
+            raise UsageError("--actor is required (an .actor.npz from `torchtrack calibrate`, a benchmark "
+                             "actor name or 'mean')")
         actor = Actor.from_spec(model, args.actor)
     db = PoseDatabase.load(args.db, model, actor) if args.tracker != "local_only" else None
     return seq, model, actor, db
+
+
+def _check_usage(args) -> None:
+    for flag, value, low in (("--mesh-every", args.mesh_every, 0), ("--chunk", args.chunk, 1),
+                             ("--start", args.start, 0), ("--overlay-frames", args.overlay_frames, 0),
+                             ("--threads", args.threads, 1)):
+        if value < low:
+            raise UsageError(f"{flag} must be >= {low}, got {value}")
+    if args.stop is not None and args.stop <= args.start:
+        raise UsageError(f"--stop {args.stop} must be after --start {args.start}")
+
+
+def _settings(args, seq, body, db, start: int, stop: int) -> dict:
+    """What determines a run's results: a resumed run must match them."""
+    from ..track.database import rest_checksum
+    from .track_store import fingerprint
+
+    cam = seq.camera
+    return {"sequence": str(Path(args.sequence).resolve()), "sequence_frames": len(seq),
+            "sequence_fingerprint": fingerprint(seq.timestamps, cam.intrinsics_tuple(), cam.T_cam_from_world),
+            "camera": None if not args.camera else str(Path(args.camera).resolve()),
+            "tracker": args.tracker, "actor": body.name, "actor_checksum": rest_checksum(body.rest_vertices),
+            "db": None if db is None else str(Path(args.db).resolve()),
+            "db_fingerprint": None if db is None else fingerprint(db.poses, db.features, db.actor_checksum),
+            "start": start, "stop": stop, "chunk": args.chunk, "threads": args.threads,
+            "mesh_every": args.mesh_every}
 
 
 def _bones():
@@ -127,96 +174,308 @@ def _px(uv: np.ndarray) -> tuple[int, int]:
     return int(np.rint(uv[0])), int(np.rint(uv[1]))
 
 
-def _write_tables(out: Path, frames, times, poses, joints, joints_camera, conf, lost) -> None:
-    """joints.csv: world x/y/z of the 51 joints, then the same in the camera frame (``cam_`` prefix)."""
-    from ..body import skeleton as sk
-    from ..io_utils import atomic_write_text
+@dataclass
+class _Progress:
+    """The run so far: chunk k being filled with rows (stage sums ms, wall s), the position of
+    the next frame in the run, the last row (what a bad frame holds) and warnings shown."""
 
-    jcols = [f"{n}_{c}" for n in sk.JOINT_NAMES for c in "xyz"]
-    jcols += [f"cam_{c}" for c in jcols]
-    head = "frame,time_s,confidence,lost,"
-    rows = [f"{f},{t:.6f},{c:.4f},{int(lo)}," + ",".join(f"{v:.5f}" for v in np.concatenate([j.reshape(-1), jc.reshape(-1)]))
-            for f, t, c, lo, j, jc in zip(frames, times, conf, lost, joints, joints_camera)]
-    atomic_write_text(out / "joints.csv", head + ",".join(jcols) + "\n" + "\n".join(rows) + "\n")
-    rows = [f"{f},{t:.6f}," + ",".join(f"{v:.6f}" for v in q) for f, t, q in zip(frames, times, poses)]
-    atomic_write_text(out / "poses.csv", "frame,time_s," + ",".join(sk.DOF_NAMES) + "\n" + "\n".join(rows) + "\n")
+    k: int = 0
+    position: int = 0
+    rows: list = field(default_factory=list)
+    stage_ms: dict = field(default_factory=dict)
+    wall_s: float = 0.0
+    last: object = None
+    warned: int = 0
+    resumed_at: int | None = None
+
+
+_MAX_WARNINGS = 20
 
 
 def run(args) -> int:
-    from ..io_utils import atomic_write_text, save_npz_checked, write_ply, write_png
-    from ..synth.bvh import write_bvh
     from ..track.tracker import TrackerConfig, create_tracker
+    from .track_store import RunStore
 
-    if args.mesh_every < 0:
-        raise TorchtrackError("--mesh-every must be >= 0")
+    _check_usage(args)
     seq, model, actor, db = _load_inputs(args)
     stop = len(seq) if args.stop is None else min(args.stop, len(seq))
-    index = list(range(max(0, args.start), stop))
+    index = list(range(args.start, stop))
     if not index:
-        raise TorchtrackError(f"no frames in [{args.start}, {stop}) of a sequence of {len(seq)} frames")
+        raise UsageError(f"no frames in [{args.start}, {stop}) of a sequence of {len(seq)} frames")
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out} is a file, expected a folder")
     tracker = create_tracker(args.tracker, model, actor, db, seq.camera, TrackerConfig(threads=args.threads))
-    body = tracker.actor
-    strip_at = set(np.linspace(0, len(index) - 1, min(args.overlay_frames, len(index))).round().astype(int).tolist())
-    strip, video = [], None
-    rec = {k: [] for k in ("pose", "joints", "joints_camera", "T", "confidence", "lost", "score", "source", "time")}
-    stage_sum: dict[str, float] = {}
+    store = RunStore(out, args.chunk)
+    prog = _begin(store, _settings(args, seq, tracker.actor, db, args.start, stop), tracker, args.resume)
+    status, stopped = "complete", None
+    try:
+        _track_frames(seq, index, tracker, store, prog, args, model)
+    except KeyboardInterrupt:
+        status = "interrupted"
+    except FrameError as exc:  # only raised with --strict
+        status, stopped = "stopped", exc
+    finally:
+        _flush(store, prog, tracker, complete=False)
+    summary = _write_outputs(out, store, prog, model, tracker, seq, args, status)
+    return _report(summary, out, stopped)
+
+
+def _begin(store, settings: dict, tracker, resume: bool) -> _Progress:
+    """Start a fresh run, or restore the tracker and progress of the run being resumed."""
+    from ..track.checkpoint import restore_tracker_state
+    from .track_store import arrays_to_rows, chunk_state
+
+    if not resume:
+        store.start(settings)
+        return _Progress()
+    kept, last = store.resume(settings)
+    prog = _Progress(k=kept, position=kept * store.chunk, resumed_at=kept * store.chunk)
+    if last is not None:
+        restore_tracker_state(tracker, *chunk_state(last))
+        prog.position = kept * store.chunk if len(last["frames"]) == store.chunk else \
+            (kept - 1) * store.chunk + len(last["frames"])
+        prog.resumed_at, prog.last = prog.position, arrays_to_rows(last)[-1]
+    log.info("resuming %s at frame %d of the run (%d complete chunks kept)", store.out, prog.position, kept)
+    return prog
+
+
+def _track_frames(seq, index: list[int], tracker, store, prog: _Progress, args, model) -> None:
     from tqdm.auto import tqdm
 
-    bar = tqdm(index, desc="tracking", unit="frame", disable=args.no_progress)
-    t0 = time.perf_counter()
+    from ..io_utils import write_ply
+
+    out = Path(args.out)
+    with tqdm(total=len(index), initial=prog.position, desc="tracking", unit="frame",
+              disable=args.no_progress) as bar:
+        t_run, done = time.perf_counter(), 0
+        for n in range(prog.position, len(index)):
+            t0 = time.perf_counter()
+            row, r = _frame(seq, index[n], tracker, prog, args.strict)
+            prog.rows.append(row)
+            prog.last, prog.position = row, n + 1
+            if r is not None:
+                for k, v in r.timings.__dict__.items():
+                    prog.stage_ms[k] = prog.stage_ms.get(k, 0.0) + v
+                if args.mesh_every and n % args.mesh_every == 0 and r.vertices is not None:
+                    write_ply(out / "meshes" / f"frame_{index[n]:06d}.ply", r.vertices, model.faces)
+            prog.wall_s += time.perf_counter() - t0
+            if len(prog.rows) == store.chunk or n + 1 == len(index):
+                _flush(store, prog, tracker, complete=True)
+            done += 1
+            bar.update(1)
+            bar.set_postfix(fps=f"{done / (time.perf_counter() - t_run):.1f}", conf=f"{row.confidence:.2f}")
+
+
+def _frame(seq, i: int, tracker, prog: _Progress, strict: bool):
+    """(FrameRow, TrackResult or None) of frame i; a bad input frame is a lost row (raised
+    with ``strict``) and is not shown to the tracker."""
+    from ..sensor.depth_io import check_depth_frame
+
     try:
-        for n, i in enumerate(bar):
-            frame = seq[i]
-            r = tracker.step(frame.depth)
-            for k, v in (("pose", r.pose), ("joints", r.joints), ("joints_camera", r.joints_camera),
-                         ("T", r.T_cam_from_world), ("confidence", r.confidence), ("lost", r.lost),
-                         ("score", r.score), ("source", r.source), ("time", frame.timestamp)):
-                rec[k].append(v)
-            for k, v in r.timings.__dict__.items():
-                stage_sum[k] = stage_sum.get(k, 0.0) + v
-            if args.mesh_every and n % args.mesh_every == 0 and r.vertices is not None:
-                write_ply(out / "meshes" / f"frame_{i:06d}.ply", r.vertices, model.faces)
-            if n in strip_at or args.video:
-                img = overlay_image(frame.depth, r.joints, seq.camera.with_extrinsics(r.T_cam_from_world), r.lost)
-                if n in strip_at:
-                    strip.append(img)
-                if args.video:
-                    video = _video_frame(video, out / "overlay.mp4", img, 1.0 / max(np.diff(seq.timestamps).mean(), 1e-3)
-                                         if len(seq) > 1 else 30.0)
-            bar.set_postfix(fps=f"{(n + 1) / (time.perf_counter() - t0):.1f}", conf=f"{r.confidence:.2f}")
-    finally:
-        bar.close()
-        if video is not None:
-            video.release()
-    wall = time.perf_counter() - t0
-    poses = torch.stack(rec["pose"]).float()
-    joints = torch.stack(rec["joints"]).float()
-    joints_camera = torch.stack(rec["joints_camera"]).float()
-    T_frames = torch.stack(rec["T"]).double()
-    camera_pose = tracker.camera_pose
-    conf = np.asarray(rec["confidence"], np.float32)
-    lost = np.asarray(rec["lost"], bool)
-    times = np.asarray(rec["time"], np.float64)
-    save_npz_checked(out / "tracking.npz", {
-        "pose": poses.numpy(), "joints": joints.numpy(), "joints_camera": joints_camera.numpy(),
-        "T_cam_from_world": T_frames[-1].numpy(), "T_cam_from_world_per_frame": T_frames.numpy(),
-        "confidence": conf, "lost": lost,
-        "score": np.asarray(rec["score"], np.float32), "timestamps": times, "frames": np.asarray(index),
-        "source": np.asarray(rec["source"], dtype=str)})
-    _write_tables(out, index, times, poses.numpy(), joints.numpy(), joints_camera.numpy(), conf, lost)
+        frame = seq[i]
+        check_depth_frame(frame.depth, _frame_source(seq, i), i)
+    except FrameError as exc:
+        if strict:
+            raise
+        if prog.warned < _MAX_WARNINGS:
+            log.warning("frame %d lost (%s): %s%s", i, exc.reason, exc,
+                        "; further bad frames are listed in summary.json" if prog.warned + 1 == _MAX_WARNINGS
+                        else "")
+        prog.warned += 1
+        return _bad_row(i, float(seq.timestamps[i]), prog.last, exc, seq.camera), None
+    r = tracker.step(frame.depth)
+    return _result_row(i, frame.timestamp, r), r
+
+
+def _frame_source(seq, i: int):
+    files = getattr(seq, "files", None)
+    return files[i] if files is not None else getattr(seq, "source", "depth frame")
+
+
+def _result_row(i: int, t: float, r):
+    from .track_store import LOST_REASONS, FrameRow
+
+    reason = "" if not r.lost else ("no_person" if r.source == "lost" else "poor_fit")
+    return FrameRow(i, t, r.pose.detach().float().cpu().numpy(), r.joints.detach().float().cpu().numpy(),
+                    r.joints_camera.detach().float().cpu().numpy(), r.T_cam_from_world.double().cpu().numpy(),
+                    float(r.confidence), bool(r.lost), float(r.score), r.source, reason,
+                    LOST_REASONS[reason] if reason else "")
+
+
+def _bad_row(i: int, t: float, last, exc, camera):
+    """A lost row for an unusable input frame: the last row's pose held (NaN before any)."""
+    from .track_store import FrameRow
+
+    if last is None:
+        nan = np.full((51, 3), np.nan, np.float32)
+        T = camera.T_cam_from_world.numpy() if camera.has_extrinsics else np.full((4, 4), np.nan)
+        return FrameRow(i, t, np.full(31, np.nan, np.float32), nan, nan, T, 0.0, True, float("nan"), "lost",
+                        exc.reason, str(exc))
+    return FrameRow(i, t, last.pose, last.joints, last.joints_camera, last.T, 0.0, True, float("nan"), "lost",
+                    exc.reason, str(exc))
+
+
+def _flush(store, prog: _Progress, tracker, complete: bool) -> None:
+    """Write the chunk being filled: complete (with the tracker's state; starts the next
+    chunk) or, on a stop inside it, incomplete (no state: a resume tracks it again)."""
+    from ..track.checkpoint import tracker_state
+
+    if not prog.rows:
+        return
+    store.write(prog.k, prog.rows, prog.stage_ms, prog.wall_s, tracker_state(tracker) if complete else None)
+    if complete:
+        prog.k, prog.rows, prog.stage_ms, prog.wall_s = prog.k + 1, [], {}, 0.0
+
+
+# ------------------------------------------------------------------------------ outputs
+def _write_outputs(out: Path, store, prog: _Progress, model, tracker, seq, args, status: str) -> dict:
+    """tracking.npz, the CSV tables, BVH, overlay and summary.json from the chunks on disk."""
+    from ..io_utils import atomic_write_text, save_npz_checked
+    from .track_store import PER_FRAME
+
+    parts: dict[str, list] = {k: [] for k in PER_FRAME}
+    stage_ms: dict[str, float] = {}
+    wall = 0.0
+    with _Tables(out) as tables:
+        for k in range(len(store.files())):
+            a = store.load(k)
+            for key in PER_FRAME:
+                parts[key].append(a[key])
+            for name, v in zip(a["stage_names"].tolist(), a["stage_ms_sum"].tolist()):
+                stage_ms[name] = stage_ms.get(name, 0.0) + v
+            wall += float(a["wall_s"])
+            tables.write(a)
+    res = {k: np.concatenate(v) for k, v in parts.items()}
+    T_all = res["T_cam_from_world_per_frame"]
+    finite = np.isfinite(T_all).all(axis=(1, 2))
+    T_end = T_all[finite][-1] if finite.any() else np.full((4, 4), np.nan)
+    save_npz_checked(out / "tracking.npz", {**res, "T_cam_from_world": T_end})
+    times = res["timestamps"]
     fps = 1.0 / max(float(np.median(np.diff(times))), 1e-3) if len(times) > 1 else 30.0
-    write_bvh(out / "motion.bvh", model, poses, fps=fps, rest_vertices=body.rest_vertices)
-    write_png(out / "overlay.png", np.concatenate(strip, axis=1))
-    summary = {"sequence": str(args.sequence), "tracker": args.tracker, "actor": body.name, "frames": len(index),
-               "wall_s": wall, "fps": len(index) / wall, "mean_confidence": float(conf.mean()),
-               "lost_frames": int(lost.sum()), "camera_pose": camera_pose.to_dict(),
-               "camera_pose_changes": int((T_frames[1:] != T_frames[:-1]).any(-1).any(-1).sum()),
-               "mean_stage_ms": {k: v / len(index) for k, v in stage_sum.items()}}
+    _write_bvh(out / "motion.bvh", model, tracker.actor, res["pose"], fps)
+    _write_pictures(out, seq, res, args, fps)
+    summary = _summary(res, args, tracker, stage_ms, wall, status, prog, finite)
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
-    print(f"tracked {len(index)} frames at {summary['fps']:.1f} fps (mean confidence {summary['mean_confidence']:.2f}, "
-          f"{summary['lost_frames']} lost) -> {out}")
+    return summary
+
+
+class _Tables:
+    """joints.csv and poses.csv, streamed chunk by chunk into temp files renamed at the end."""
+
+    def __init__(self, out: Path):
+        from ..body import skeleton as sk
+
+        self.out, self.sk, self._stack = out, sk, contextlib.ExitStack()
+
+    def __enter__(self) -> "_Tables":
+        from ..io_utils import atomic_open
+
+        sk = self.sk
+        self.joints = self._stack.enter_context(atomic_open(self.out / "joints.csv"))
+        self.poses = self._stack.enter_context(atomic_open(self.out / "poses.csv"))
+        jcols = [f"{n}_{c}" for n in sk.JOINT_NAMES for c in "xyz"]
+        self.joints.write("frame,time_s,confidence,lost," + ",".join(jcols + [f"cam_{c}" for c in jcols]) + "\n")
+        self.poses.write("frame,time_s," + ",".join(sk.DOF_NAMES) + "\n")
+        return self
+
+    def write(self, a: dict) -> None:
+        n = len(a["frames"])
+        jv = np.concatenate([a["joints"].reshape(n, -1), a["joints_camera"].reshape(n, -1)], axis=1)
+        for f, t, c, lo, j, q in zip(a["frames"], a["timestamps"], a["confidence"], a["lost"], jv, a["pose"]):
+            self.joints.write(f"{f},{t:.6f},{c:.4f},{int(lo)}," + ",".join(f"{v:.5f}" for v in j) + "\n")
+            self.poses.write(f"{f},{t:.6f}," + ",".join(f"{v:.6f}" for v in q) + "\n")
+
+    def __exit__(self, *exc) -> None:
+        self._stack.__exit__(*exc)
+
+
+def _write_bvh(path: Path, model, body, poses: np.ndarray, fps: float) -> None:
+    """BVH of the tracked poses; rows without a pose (bad frames before the first tracked one)
+    take the first pose there is."""
+    from ..synth.bvh import write_bvh
+
+    ok = np.isfinite(poses).all(axis=1)
+    if not ok.any():
+        log.warning("no pose to write to %s", path)
+        return
+    q = poses.copy()
+    q[~ok & (np.cumsum(ok) == 0)] = q[ok][0]
+    write_bvh(path, model, torch.from_numpy(q), fps=fps, rest_vertices=body.rest_vertices)
+
+
+def _depth_or_blank(seq, i: int) -> torch.Tensor:
+    try:
+        return seq[i].depth
+    except FrameError:
+        return torch.zeros(seq.camera.shape)
+
+
+def _write_pictures(out: Path, seq, res: dict, args, fps: float) -> None:
+    """overlay.png (a strip of --overlay-frames frames) and, with --video, overlay.mp4."""
+    from ..io_utils import write_png
+
+    T, frames = res["T_cam_from_world_per_frame"], res["frames"]
+
+    def draw(n: int) -> np.ndarray:
+        cam = seq.camera.with_extrinsics(T[n]) if np.isfinite(T[n]).all() else seq.camera
+        return overlay_image(_depth_or_blank(seq, int(frames[n])), torch.from_numpy(res["joints"][n]), cam,
+                             bool(res["lost"][n]))
+
+    k = min(args.overlay_frames, len(frames))
+    if k:
+        at = np.linspace(0, len(frames) - 1, k).round().astype(int)
+        write_png(out / "overlay.png", np.concatenate([draw(int(n)) for n in at], axis=1))
+    if args.video:
+        writer = None
+        try:
+            for n in range(len(frames)):
+                writer = _video_frame(writer, out / "overlay.mp4", draw(n), fps)
+        finally:
+            if writer is not None:
+                writer.release()
+
+
+def _summary(res: dict, args, tracker, stage_ms: dict, wall: float, status: str, prog: _Progress,
+             finite: np.ndarray) -> dict:
+    from .track_store import LOST_REASONS
+
+    n = len(res["frames"])
+    reasons, counts = np.unique(res["lost_reason"][res["lost"]], return_counts=True)
+    by_reason = {str(r): {"frames": int(c), "meaning": LOST_REASONS.get(str(r), "")} for r, c in zip(reasons, counts)}
+    bad = [i for i in range(n) if res["lost_reason"][i] not in ("", "no_person", "poor_fit")]
+    T = res["T_cam_from_world_per_frame"][finite]
+    pose = tracker.camera_pose
+    return {"sequence": str(args.sequence), "tracker": args.tracker, "actor": tracker.actor.name, "status": status,
+            "frames": n, "tracked_frames": int((~res["lost"]).sum()), "lost_frames": int(res["lost"].sum()),
+            "lost_by_reason": by_reason,
+            "bad_input_frames": [{"frame": int(res["frames"][i]), "reason": str(res["lost_reason"][i]),
+                                  "problem": str(res["lost_problem"][i])} for i in bad[:1000]],
+            "resumed_at_position": prog.resumed_at,
+            "wall_s": wall, "fps": n / wall if wall > 0 else None,
+            "mean_confidence": float(res["confidence"].mean()),
+            "camera_pose": None if pose is None else pose.to_dict(),
+            "camera_pose_changes": int((T[1:] != T[:-1]).any(-1).any(-1).sum()),
+            "mean_stage_ms": {k: v / n for k, v in stage_ms.items()}}
+
+
+def _report(summary: dict, out: Path, stopped) -> int:
+    """Print the outcome; the exit code (0 tracked, 1 nothing tracked or --strict stop, 130 Ctrl-C)."""
+    lost = summary["lost_by_reason"]
+    why = ", ".join(f"{v['frames']} {k}" for k, v in lost.items())
+    fps = f" at {summary['fps']:.1f} fps" if summary["fps"] else ""
+    print(f"tracked {summary['tracked_frames']} of {summary['frames']} frames{fps} (mean confidence "
+          f"{summary['mean_confidence']:.2f}; {summary['lost_frames']} lost{': ' + why if why else ''}) -> {out}")
+    if stopped is not None:
+        raise TorchtrackError(f"--strict: stopped at bad frame {stopped.frame}: {stopped} (the {summary['frames']} "
+                              f"frames before it are written to {out})")
+    if summary["status"] == "interrupted":
+        print(f"interrupted: the results so far are in {out}; continue with the same command and --resume")
+        return 130
+    if summary["tracked_frames"] == 0:
+        detail = "; ".join(f"{v['frames']} {k}: {v['meaning']}" for k, v in lost.items())
+        raise TorchtrackError(f"no frame could be tracked ({detail}); the per-frame reasons are in "
+                              f"{out / 'tracking.npz'} (lost_reason, lost_problem)")
     return 0
 
 
