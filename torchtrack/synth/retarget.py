@@ -166,7 +166,7 @@ def _head_height(pos: np.ndarray, rest: SourceRest, rmap: ResolvedMap) -> float:
     if not head or not feet:
         return math.nan
     floor = (pos[:, feet, 2] - rest.heights[feet]).min(1)
-    return float(np.median(pos[:, head[0], 2] - floor) + 0.0)
+    return float(np.median(pos[:, head[0], 2] - floor))
 
 
 def build_targets(bvh: BvhData, rmap: ResolvedMap, rest_joints: torch.Tensor, fps: float, up: str = "auto",
@@ -245,13 +245,7 @@ def _resample(times_src: np.ndarray, times: np.ndarray, values: np.ndarray) -> n
 
 def _heading(positions: np.ndarray, rmap: ResolvedMap) -> float:
     """Yaw (radians) of the left-minus-right hip (or shoulder) vector at frame 0; 0 faces -Y."""
-    ours = rmap.ours.tolist()
-    for left, right in (("thigh_l", "thigh_r"), ("upperarm_l", "upperarm_r")):
-        a, b = sk.JOINT_NAMES.index(left), sk.JOINT_NAMES.index(right)
-        if a in ours and b in ours:
-            v = positions[0, ours.index(a)] - positions[0, ours.index(b)]
-            return math.atan2(v[1], v[0])
-    return 0.0
+    return float(_headings(positions[:1], rmap)[0])
 
 
 def _headings(positions: np.ndarray, rmap: ResolvedMap) -> np.ndarray:
