@@ -106,10 +106,14 @@ def load_npz_checked(path: str | os.PathLike, required: Mapping[str, int] | None
         raise DataFileError(path, f"is a folder, expected a {what} (.npz)")
     if path.stat().st_size == 0:
         raise DataFileError(path, f"{what} is empty (0 bytes)")
+    with open(path, "rb") as f:
+        magic = f.read(6)
+    if magic.startswith(b"\x93NUMPY"):
+        raise DataFileError(path, f"{what} is a single .npy array, not an npz archive")
+    if not magic.startswith((b"PK\x03\x04", b"PK\x05\x06")):
+        raise DataFileError(path, f"{what} is not an npz archive (unknown file format; truncated or corrupted?)")
     try:
         z = np.load(path, allow_pickle=False)
-        if not isinstance(z, np.lib.npyio.NpzFile):
-            raise DataFileError(path, f"{what} is a single .npy array, not an npz archive")
         with z:
             arrays = {k: z[k] for k in z.files}
     except DataFileError:

@@ -69,48 +69,64 @@ def _flag_camera(args):
 
 
 def _camera(args):
-    from ..sensor.camera import PinholeCamera
+    from ..sensor.depth_io import read_camera_json
 
     if args.camera is not None:
-        return PinholeCamera.load_json(args.camera)
+        return read_camera_json(args.camera)
     return _flag_camera(args)
 
 
 def load_frame(path: Path, camera, index: int = 0, depth_scale: float = 0.001):
-    """(depth (H, W) metres, camera) of frame ``index`` of one input (see the module doc)."""
+    """(depth (H, W) metres, camera) of frame ``index`` of one input (see the module doc).
+
+    A frame that cannot be read or used (truncated, wrong bit depth or size, NaN, all zero,
+    nothing within range) is an error naming the input, the frame and the problem:
+    calibration needs every frame it is given."""
+    from ..sensor.depth_io import FrameError, check_depth_frame
+
+    path = Path(path)
+    try:
+        depth, cam = _read_frame(path, camera, index, depth_scale)
+        check_depth_frame(depth, path, index)
+    except FrameError as exc:
+        where = "" if Path(exc.path) == path else f"{exc.path}: "
+        raise TorchtrackError(f"calibration input {path}, frame {index}: {where}{exc.problem} (calibration needs "
+                              "every frame it is given)") from None
+    return depth, cam
+
+
+def _read_frame(path: Path, camera, index: int, depth_scale: float):
     import torch
 
     from ..errors import DataFileError
-    from ..sensor.depth_io import load_depth_array, open_sequence, read_raw_depth
+    from ..sensor.depth_io import open_sequence, read_camera_json, read_depth_png, read_raw_depth
 
-    path = Path(path)
     if not path.exists():
         raise DataFileError(path, "input not found")
     if path.is_dir() and (path / "camera.json").exists():
         seq = open_sequence(path)
-        return seq[index].depth, seq.camera if camera is None else camera
+        return _frame_of(seq, index, path), seq.camera if camera is None else camera
     sidecar = (path.parent if path.is_file() else path) / "camera.json"
     if camera is None and sidecar.exists():
-        from ..sensor.camera import PinholeCamera
-        camera = PinholeCamera.load_json(sidecar)
+        camera = read_camera_json(sidecar)
     if camera is None:
         raise TorchtrackError(f"{path}: the frame carries no camera intrinsics; give --camera camera.json or "
                               "--width --height --fx --fy [--cx --cy]")
     if path.suffix in (".npy", ".npz"):
-        stack = load_depth_array(path)
-        if not -len(stack) <= index < len(stack):
-            raise TorchtrackError(f"{path}: frame {index} out of range ({len(stack)} frames)")
-        return stack[index], camera
+        return _frame_of(open_sequence(path, camera), index, path), camera
     if path.is_dir():
-        seq = open_sequence(path, camera, depth_scale=depth_scale)
-        return seq[index].depth, camera
+        return _frame_of(open_sequence(path, camera, depth_scale=depth_scale), index, path), camera
+    if index != 0:
+        raise TorchtrackError(f"{path}: a single frame file holds one frame, --frame {index} is out of range")
     if path.suffix.lower() == ".png":
-        from ..sensor.depth_io import read_depth_png
-
-        if index != 0:
-            raise TorchtrackError(f"{path}: a PNG holds one frame, --frame {index} is out of range")
         return torch.from_numpy(read_depth_png(path, depth_scale, shape=camera.shape)), camera
     return read_raw_depth(path, camera.width, camera.height, depth_scale), camera
+
+
+def _frame_of(seq, index: int, path: Path):
+    if not -len(seq) <= index < len(seq):
+        raise TorchtrackError(f"{path}: frame {index} out of range ({len(seq)} frames)")
+    return seq[index].depth
 
 
 def _views(args, n: int) -> list:
