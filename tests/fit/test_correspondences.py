@@ -2,9 +2,10 @@
 
 import torch
 
-from torchtrack.fit.correspondences import (CloudIndex, closest_point_on_triangle, cloud_to_mesh, concat_pairs,
-                                            find_pairs, pixel_faces, plane_pairs, vertex_face_table,
-                                            visible_surface)
+from torchtrack.fit.correspondences import (CloudIndex, DepthRange, closest_point_on_triangle, cloud_to_mesh,
+                                            concat_pairs, find_pairs, observed_vertices, pixel_faces, plane_pairs,
+                                            vertex_face_table, visible_surface)
+from torchtrack.sensor.camera import camera_preset, look_at
 
 from fit_helpers import calibration_poses
 
@@ -103,3 +104,44 @@ def test_find_pairs_directions_and_weights(model13, near_camera):
     assert both.num_pairs == p.num_pairs + 5
     assert torch.allclose(both.vertex_ids[both.corners[-5:, 0]], torch.arange(5))
     assert torch.allclose(both.targets[-5:, 2], torch.zeros(5))
+
+
+def test_observed_vertices_border_and_range():
+    """Slow twin: per-point loop over the documented rule (pixel centres at integers)."""
+    cam = camera_preset("kinect_v1_320", look_at((0.0, -2.0, 1.0), (0.0, 0.0, 1.0)))
+    g = torch.Generator().manual_seed(0)
+    pts = torch.rand(400, 3, generator=g) * torch.tensor([3.0, 4.0, 3.0]) - torch.tensor([1.5, 1.9, 0.5])
+    rng = DepthRange(0.4, 3.0)
+    got = observed_vertices(pts, cam, border_px=3.0, depth_range=rng, range_margin=0.05)
+    proj = cam.project(pts)
+    for (u, v), z, ok in zip(proj.pixels.tolist(), proj.depth.tolist(), got.tolist()):
+        want = (z > 0 and 2.5 <= u < cam.width - 3.5 and 2.5 <= v < cam.height - 3.5 and 0.45 <= z <= 2.95)
+        assert ok == want
+    assert 0 < int(got.sum()) < 400
+    plain = observed_vertices(pts, cam)  # no margins, no range: the image itself
+    assert torch.equal(plain, cam.in_image(proj.pixels) & (proj.depth > 0))
+
+
+def test_depth_range_of_segmentation():
+    assert DepthRange.of_segmentation() == DepthRange(0.4, 4.5)  # segment_foreground's defaults
+    assert DepthRange.of_segmentation({"max_depth": 3.0}) == DepthRange(0.4, 3.0)
+
+
+def test_find_pairs_observed_masks_only_mesh_to_cloud(model13):
+    """Feet below the image border: no mesh -> cloud pair reaches them, every cloud point keeps its pair."""
+    cam = camera_preset("kinect_v1", look_at((0.0, -2.2, 1.0), (0.0, 0.0, 1.3)))  # pitched up: feet cut
+    out = model13(torch.zeros(1, 13), calibration_poses()[:1])
+    v, n = out.vertices[0], out.normals[0]
+    surf = visible_surface(v, n, model13.faces, cam)
+    observed = observed_vertices(v, cam, border_px=3.0)
+    assert int((surf.visible & ~observed).sum()) > 0  # visible vertices in the border band
+    table = vertex_face_table(model13.faces, model13.num_vertices)
+    cloud = CloudIndex(v[surf.visible & observed][::3])
+    p = find_pairs(v, surf, model13.faces, table, cloud, observed=observed)
+    mesh = p.cloud_ids < 0
+    m_ids = p.vertex_ids[p.corners[mesh, 0]]
+    assert int(mesh.sum()) == int((surf.visible & observed).sum())
+    assert bool(observed[m_ids].all())
+    assert int((~mesh).sum()) == len(cloud)
+    everything = find_pairs(v, surf, model13.faces, table, cloud)
+    assert int((everything.cloud_ids < 0).sum()) == int(surf.visible.sum())

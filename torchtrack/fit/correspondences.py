@@ -28,17 +28,18 @@ Glossary: P vertices, F faces, N cloud points, n pairs, V vertices used by a fra
 
 from __future__ import annotations
 
+import inspect
 from typing import NamedTuple
 
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from ..sensor.camera import PinholeCamera
+from ..sensor.camera import PinholeCamera, Projection
 from ..sensor.render import render_depth
 
 __all__ = ["Pairs", "CloudIndex", "VisibleSurface", "DepthRange", "vertex_face_table", "visible_surface",
-           "visible_vertices", "observed_vertices",
+           "visible_vertices", "in_view", "observed_vertices",
            "closest_point_on_triangle", "mesh_to_cloud", "cloud_to_mesh", "pixel_faces", "find_pairs",
            "concat_pairs", "plane_pairs"]
 
@@ -148,25 +149,43 @@ class DepthRange(NamedTuple):
     near: float
     far: float
 
+    @classmethod
+    def of_segmentation(cls, segment_kwargs: dict | None = None) -> DepthRange:
+        """The range :func:`~torchtrack.sensor.segment.segment_foreground` keeps with these
+        keyword arguments (its own defaults, 0.4-4.5 m, for those not given)."""
+        from ..sensor.segment import segment_foreground
 
-def observed_vertices(vertices: torch.Tensor, camera: PinholeCamera, *, border_px: float = 0.0,
-                      depth_range: DepthRange | None = None, range_margin: float = 0.0) -> torch.Tensor:
-    """Vertices (..., P) bool of vertices (..., P, 3) (world frame) inside the volume the camera
-    observes: projecting at least ``border_px`` pixels inside the image (pixel centres at
-    integers, the image spans [-0.5, W - 0.5)) and, with ``depth_range``, with a camera depth
-    at least ``range_margin`` inside [near, far]. Occlusion is not tested here.
+        params = inspect.signature(segment_foreground).parameters
+        kw = segment_kwargs or {}
+        return cls(float(kw.get("min_depth", params["min_depth"].default)),
+                   float(kw.get("max_depth", params["max_depth"].default)))
+
+
+def in_view(proj: Projection, camera: PinholeCamera, *, border_px: float = 0.0,
+            depth_range: DepthRange | None = None, range_margin: float = 0.0) -> torch.Tensor:
+    """Points (...) bool of projections (pixels (..., 2), depth (...)) by ``camera`` that lie
+    inside the volume it observes: at least ``border_px`` pixels inside the image (pixel
+    centres at integers, the image spans [-0.5, W - 0.5)) and, with ``depth_range``, with a
+    camera depth at least ``range_margin`` inside [near, far]. Occlusion is not tested here.
 
     The margins keep pairs away from where the data is truncated: a vertex just inside the
     border has its closest data point cut off on one side, and near the range limits the
     depth noise (~3 cm at 4.5 m on a Kinect v1) straddles the gate.
     """
-    proj = camera.project(vertices.detach())
     u, v, z = proj.pixels[..., 0], proj.pixels[..., 1], proj.depth
     b = border_px - 0.5
-    ok = (z > 0) & (u >= b) & (u <= camera.width - 1 - b) & (v >= b) & (v <= camera.height - 1 - b)
+    ok = (z > 0) & (u >= b) & (u < camera.width - 1 - b) & (v >= b) & (v < camera.height - 1 - b)
     if depth_range is not None:
         ok = ok & (z >= depth_range.near + range_margin) & (z <= depth_range.far - range_margin)
     return ok
+
+
+def observed_vertices(vertices: torch.Tensor, camera: PinholeCamera, *, border_px: float = 0.0,
+                      depth_range: DepthRange | None = None, range_margin: float = 0.0) -> torch.Tensor:
+    """Vertices (..., P) bool of world-frame vertices (..., P, 3) inside the observed volume of
+    ``camera`` (see :func:`in_view`): where data could be, occlusion aside."""
+    return in_view(camera.project(vertices.detach()), camera, border_px=border_px, depth_range=depth_range,
+                   range_margin=range_margin)
 
 
 def visible_vertices(vertices: torch.Tensor, normals: torch.Tensor, faces: torch.Tensor,

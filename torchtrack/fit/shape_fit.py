@@ -30,7 +30,6 @@ Pipeline of :func:`fit_shape`:
 
 from __future__ import annotations
 
-import inspect
 import logging
 import math
 import time
@@ -49,7 +48,7 @@ from .correspondences import (CloudIndex, DepthRange, Pairs, cloud_to_mesh, conc
 from .solver import BodyState, SolverSettings, lm_solve, pose_gauss_newton, posed
 
 __all__ = ["Level", "FitConfig", "FrameCloud", "FitResult", "fit_shape", "frame_cloud", "level_camera",
-           "floor_camera_pose", "segment_range", "front_yaw", "initial_pose", "foot_vertices", "fit_pose", "DEFAULT_LEVELS"]
+           "floor_camera_pose", "front_yaw", "initial_pose", "foot_vertices", "fit_pose", "DEFAULT_LEVELS"]
 
 log = logging.getLogger(__name__)
 
@@ -61,7 +60,8 @@ class Level:
     robust cost's delta for this level, the number of leading shape components
     optimised at this level (None: the solver's delta, all components), and the
     adaptive pair rejection factor (pairs beyond trim x the median distance; None: off),
-    and the mesh -> cloud weight at this level (None: ``FitConfig.mesh_weight``)."""
+    the mesh -> cloud weight at this level (None: ``FitConfig.mesh_weight``) and the
+    point-to-plane / point-to-point switch distance tau of Eq. 4 (None: the solver's)."""
 
     num_mesh: int | None
     num_cloud: int | None
@@ -80,7 +80,14 @@ class Level:
 # cloud -> mesh term only: with a discretely sampled cloud, the mesh -> cloud pairs are
 # biased at silhouettes and sharp features (0.4 mm mean at the true body), enough to
 # move weakly observed shape components by 0.1-0.3 standard deviations (tests).
-DEFAULT_LEVELS = (Level(300, 600, 8, 3, 0.30, 0.1), Level(1000, 2500, 4, 3, 0.10, trim=4.0),
+# The first level keeps pairs up to 5 cm apart point-to-plane (the paper's 15 mm from the
+# second on): closest-point ICP converges linearly, slowest where point-to-point pairs pin
+# the mesh to wrong targets, and from the mean body the slowest direction is the body
+# height against the root height (the mesh must slide along the vertical surfaces of legs
+# and torso). With the feet cut off by the image border, nothing below anchors the slide:
+# a 1.91 m person stopped 3 cm high and 6 cm short within the budget at 15 mm (bench_shape
+# feet_cut without the floor prior: 12.8 mm against 4.0 mm), and the full views gain too.
+DEFAULT_LEVELS = (Level(300, 600, 8, 3, 0.30, 0.1, tau=0.05), Level(1000, 2500, 4, 3, 0.10, trim=4.0),
                   Level(None, None, 2, 3, 0.05, trim=4.0, mesh_weight=0.0))
 
 
@@ -225,7 +232,7 @@ def frame_cloud(frame, camera: PinholeCamera | None, index: int = 0, segment_kwa
         if floor and not camera.has_extrinsics:
             world_cam = camera.with_extrinsics(floor_camera_pose(floor[0]))
         pts = world_cam.camera_to_world(seg.points.to(torch.float32))
-        cloud = FrameCloud(pts, world_cam, seg.mask.nonzero(), depth_range=segment_range(kw))
+        cloud = FrameCloud(pts, world_cam, seg.mask.nonzero(), depth_range=DepthRange.of_segmentation(kw))
         if floor:
             # the segmentation removed points within max(plane_tol, plane_tol_rel z^2) of the floor
             z = float(seg.points[:, 2].max()) if seg.points.numel() else 0.0
@@ -237,17 +244,6 @@ def frame_cloud(frame, camera: PinholeCamera | None, index: int = 0, segment_kwa
                               f"got shape {tuple(t.shape)}")
     _check_cloud(cloud.points, index, min_points)
     return cloud
-
-
-def segment_range(segment_kwargs: dict | None = None) -> DepthRange:
-    """The depth range :func:`~torchtrack.sensor.segment.segment_foreground` keeps with these
-    keyword arguments (its own defaults for those not given)."""
-    from ..sensor.segment import segment_foreground
-
-    params = inspect.signature(segment_foreground).parameters
-    kw = segment_kwargs or {}
-    return DepthRange(float(kw.get("min_depth", params["min_depth"].default)),
-                      float(kw.get("max_depth", params["max_depth"].default)))
 
 
 def floor_camera_pose(floor) -> torch.Tensor:

@@ -23,9 +23,15 @@ direction's weights sum to 1 (a mean squared distance per direction, as in
 are dropped.
 
 Visibility of a tracking vertex: its normal faces the camera and, projected into the
-segmented depth image, it falls inside the image and is not hidden behind an observed
-surface by more than ``occlusion_tol`` (projective test against the observation; cheaper than a z-buffer
-and right where the model's own occluders are wrong).
+segmented depth image, it falls inside the image and the segmentation's depth range and
+is not hidden behind an observed surface by more than ``occlusion_tol`` (projective test
+against the observation; cheaper than a z-buffer and right where the model's own
+occluders are wrong).
+
+Image borders and range limits are unobserved, not empty: a vertex beyond them (or
+within ``border_margin_px`` of the border, ``range_margin`` of the range limits) has no
+data by construction, so it gets no mesh -> cloud pair, which would pull the body into
+the frame; it still serves as a cloud -> mesh candidate when visible.
 
 Step control (per stream, no host sync): Levenberg-Marquardt damping ``mu``; the
 pairs are rebuilt at every iteration; a step is kept when the energy of the
@@ -40,7 +46,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -49,7 +55,7 @@ from scipy.spatial import cKDTree
 
 from ..body import kinematics as kin
 from ..body import skeleton as sk
-from ..fit.correspondences import CloudIndex
+from ..fit.correspondences import CloudIndex, DepthRange, in_view
 from ..fit.energy import TAU, robust_cost, robust_weights
 from ..sensor.camera import PinholeCamera
 
@@ -70,6 +76,7 @@ __all__ = [
     "gauss_newton",
     "gn_iterate",
     "gn_start",
+    "in_view_mask",
     "make_pairs",
     "nearest_rows",
     "normal_equations_batched",
@@ -99,6 +106,10 @@ class LocalOptConfig:
     damping_up: float = 4.0
     damping_down: float = 0.4
     occlusion_tol: float = 0.06
+    # mesh -> cloud pairs only from vertices at least this many pixels (of the observation's
+    # camera) inside the image border and this far (metres) inside the depth range
+    border_margin_px: float = 2.0
+    range_margin: float = 0.05
     cloud_to_hidden: bool = False
     limits: bool = True
 
@@ -135,7 +146,8 @@ class Observation:
     centroid (3,); depth (H, W) the segmented depth (0 outside the person) for the
     projective occlusion test; camera; space (the world <-> model map); camera_position
     (3,) in model space; generator: the stream's random source for pair sampling;
-    spacing: typical distance between neighbouring points of ``points`` (metres).
+    spacing: typical distance between neighbouring points of ``points`` (metres);
+    depth_range: the camera-z range the segmentation kept (default: segment_foreground's).
     """
 
     points: torch.Tensor
@@ -147,6 +159,7 @@ class Observation:
     camera_position: torch.Tensor
     generator: torch.Generator
     spacing: float = 0.0
+    depth_range: DepthRange = field(default_factory=DepthRange.of_segmentation)
 
 
 def point_spacing(points: torch.Tensor, index: CloudIndex | None = None, sample: int = 64) -> float:
@@ -334,18 +347,28 @@ def pose_body(model, template: BodyTemplate, pose: torch.Tensor, jacobian: bool 
     return Posed(v, n, k.positions, T, jac)
 
 
+def in_view_mask(vertices: torch.Tensor, obs: Observation, margin_px: float = 0.0,
+                 range_margin: float = 0.0) -> torch.Tensor:
+    """Vertices (..., M) bool (model space (..., M, 3)) inside the volume the stream's camera
+    observes: ``margin_px`` pixels inside the image, ``range_margin`` metres inside the
+    depth range (see :func:`torchtrack.fit.correspondences.in_view`)."""
+    proj = obs.camera.project(obs.space.to_world(vertices))
+    return in_view(proj, obs.camera, border_px=margin_px, depth_range=obs.depth_range, range_margin=range_margin)
+
+
 def visible_mask(vertices: torch.Tensor, normals: torch.Tensor, obs: Observation, tol: float,
                  occlusion: bool = True) -> torch.Tensor:
     """Visible tracking vertices (..., M) bool of one stream: facing the camera, inside the image
-    (a part beyond the image border is not observed, so it must not be pulled into view) and
-    not hidden behind the observed surface by more than ``tol`` (vertices, normals (..., M, 3)
-    model space). ``occlusion=False`` skips the hidden test."""
+    and the depth range (a part beyond the image border or the range limits is not observed,
+    so it must not be pulled into view) and not hidden behind the observed surface by more
+    than ``tol`` (vertices, normals (..., M, 3) model space). ``occlusion=False`` skips the
+    hidden test."""
     facing = ((vertices - obs.camera_position.to(vertices)) * normals).sum(-1) < 0
     proj = obs.camera.project(obs.space.to_world(vertices))
     uv = proj.pixels.round().long()
     H, W = obs.depth.shape
     u, v = uv[..., 0], uv[..., 1]
-    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H) & (proj.depth > 0)
+    inside = in_view(proj, obs.camera, depth_range=obs.depth_range)
     seen = obs.depth.to(vertices)[v.clamp(0, H - 1), u.clamp(0, W - 1)]
     if not occlusion:
         return facing & inside
@@ -404,13 +427,16 @@ def nearest_rows(x: torch.Tensor, y: torch.Tensor, allowed: torch.Tensor | None 
 def make_pairs(posed: Posed, observations: Sequence[Observation], cfg: LocalOptConfig) -> PairBatch:
     """Both-way pairs of B streams at posed tracking vertices (B, M, 3).
 
-    mesh -> cloud by the stream's k-d tree; cloud -> mesh by a small k-d tree over the
+    mesh -> cloud by the stream's k-d tree, from the visible tracking vertices inside the
+    observed volume by the configured margins; cloud -> mesh by a small k-d tree over the
     visible tracking vertices (host)."""
     v = posed.vertices.detach()
     dev, dt = v.device, v.dtype
     B, n_c = v.shape[0], cfg.num_cloud
     vis = torch.stack([visible_mask(v[b], posed.normals[b], o, cfg.occlusion_tol) for b, o in enumerate(observations)])
-    mesh = [_mesh_to_cloud(v[b], vis[b], o, cfg) for b, o in enumerate(observations)]
+    observed = torch.stack([in_view_mask(v[b], o, cfg.border_margin_px, cfg.range_margin)
+                            for b, o in enumerate(observations)])
+    mesh = [_mesh_to_cloud(v[b], vis[b] & observed[b], o, cfg) for b, o in enumerate(observations)]
     vm, tm, dm = (torch.stack(t).to(dev) for t in zip(*mesh))
     pts = torch.zeros(B, n_c, 3, dtype=dt, device=dev)
     have = torch.zeros(B, n_c, dtype=torch.bool, device=dev)
