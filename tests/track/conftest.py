@@ -13,10 +13,12 @@ def m1(body_model):
 
 @pytest.fixture(scope="session")
 def small_db(body_model, m1):
-    """2,000 poses for actor M1 (motion library take 1, 20 s per class, mirrored, sampler), exact index."""
+    """2,000 poses for actor M1 (motion library take 1, 20 s per class, mirrored, sampler; without the
+    shipped mocap set, which would fill most of so small a database), exact index."""
     from torchtrack.track import PoseDatabase
 
-    return PoseDatabase.build(body_model, m1, size=2000, seed=0, library_seconds=20.0, index="flat", progress=False)
+    return PoseDatabase.build(body_model, m1, size=2000, seed=0, library_seconds=20.0, index="flat", progress=False,
+                               mocap=False)
 
 
 @pytest.fixture(scope="session")

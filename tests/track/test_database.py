@@ -208,3 +208,22 @@ def test_cli_builds_a_loadable_database(body_model, m1, tmp_path, capsys):
     assert args.func(args) == 0
     assert "built in" in capsys.readouterr().out
     assert PoseDatabase.load(out, body_model, m1).size == 300
+
+
+def test_default_database_mixes_mocap_procedural_and_sampled(body_model, m1, one_thread):
+    from torchtrack.synth.mocap_poses import load_mocap_poses
+    from torchtrack.track.database import PoseDatabase, mocap_pose_set
+
+    db = PoseDatabase.build(body_model, m1, size=1500, library_seconds=10.0, index="flat", progress=False)
+    src = db.config["sources"]
+    assert sum(src.values()) == db.size == 1500
+    assert src["mocap"] + src["mocap-mirrored"] > 0 and src["procedural"] > 0
+    # Subject filtering: what the real-motion benchmark relies on to keep test subjects out.
+    every = load_mocap_poses()
+    first = every.subjects[0]
+    kept = mocap_pose_set(exclude_subjects=(first,))
+    assert kept.poses.shape[0] == every.num_poses - int((every.subject == first).sum())
+    assert mocap_pose_set(exclude_subjects=every.subjects).poses.shape[0] == 0
+    off = PoseDatabase.build(body_model, m1, size=500, library_seconds=10.0, index="flat", progress=False,
+                             mocap=False)
+    assert off.config["sources"]["mocap"] == off.config["sources"]["mocap-mirrored"] == 0

@@ -12,8 +12,8 @@ log = logging.getLogger(__name__)
 def add_parser(sub) -> None:
     p = sub.add_parser(
         "build-db", help="build the pose database of an actor",
-        description="Pose the motion-library poses (take 1, mirrored, plus a pose sampler and optional BVH "
-                    "motions) with the actor's own mesh, compute lookup features and save them with a faiss "
+        description="Pose the motion-library poses (take 1), the shipped real-motion (CMU mocap) poses, their "
+                    "mirror images, a pose sampler and optional BVH motions with the actor's own mesh, compute lookup features and save them with a faiss "
                     "index. Use the actor file 'mean' for the un-personalised (mean-body) baseline database.",
         epilog="example: torchtrack build-db out/m1.actor.npz --out out/m1.posedb.npz --size 50000\n"
                "         torchtrack build-db M1 --out out/M1.posedb.npz   (a benchmark actor by name)",
@@ -23,6 +23,10 @@ def add_parser(sub) -> None:
     p.add_argument("--out", required=True, metavar="DB_FILE", help="database file to write (.posedb.npz)")
     p.add_argument("--size", type=int, default=50_000, help="number of poses (default: 50000)")
     p.add_argument("--bvh", nargs="*", default=[], metavar="FILE", help="BVH motion files to add")
+    p.add_argument("--no-mocap", action="store_true",
+                   help="leave out the shipped real-motion pose set (CMU mocap, torchtrack/assets/)")
+    p.add_argument("--exclude-subjects", type=int, nargs="*", default=[], metavar="N",
+                   help="CMU subjects of the shipped pose set to leave out (e.g. to test on them)")
     p.add_argument("--device", default="cpu", help="cpu or cuda (features are computed there)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--frame", choices=("view", "root"), default="view",
@@ -67,13 +71,12 @@ def run(args) -> int:
     t0 = time.perf_counter()
     db = PoseDatabase.build(model, actor, size=args.size, seed=args.seed, device=args.device, frame=args.frame,
                             index=args.index, bvh=args.bvh, min_distance=args.min_distance,
-                            library_seconds=args.library_seconds,
-                            progress=not args.no_progress)
+                            library_seconds=args.library_seconds, mocap=not args.no_mocap,
+                            exclude_subjects=args.exclude_subjects, progress=not args.no_progress)
     path = db.save(args.out)
     dt = time.perf_counter() - t0
-    src = db.source
-    print(f"pose database for actor {actor.name!r}: {db.size} poses "
-          f"({int((src == 0).sum())} motion, {int((src == 1).sum())} mirrored, {int((src == 2).sum())} sampled), "
+    counts = ", ".join(f"{n} {k}" for k, n in db.config["sources"].items())
+    print(f"pose database for actor {actor.name!r}: {db.size} poses ({counts}), "
           f"feature dim {db.features.shape[1]}, {db.index_kind} index -> {path}")
     print(f"built in {dt:.1f} s (pose set {db.config['pose_set_s']:.1f} s, features {db.config['features_s']:.1f} s)")
     return 0

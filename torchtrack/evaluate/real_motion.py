@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -68,6 +68,8 @@ class RealMotionConfig:
     trackers: tuple[str, ...] = ("personalised", "baseline")
     #: databases with the shipped mocap pose set (test subjects excluded); False for an A/B
     mocap: bool = True
+    #: the trackers' free-space weight (:class:`torchtrack.track.fusion.FusionConfig`); None: default
+    free_space_weight: float | None = None
 
 
 @dataclass(frozen=True)
@@ -151,7 +153,10 @@ def _track(kind: str, model, clip: RealClip, db, camera: PinholeCamera, cfg: Rea
 
     actor = Actor.benchmark(model, clip.actor)
     given = camera if cfg.camera_known else camera.with_extrinsics(np.eye(4))
-    tracker = create_tracker(kind, model, actor, db, given, TrackerConfig())
+    tc = TrackerConfig()
+    if cfg.free_space_weight is not None:
+        tc = replace(tc, fusion=replace(tc.fusion, free_space_weight=cfg.free_space_weight))
+    tracker = create_tracker(kind, model, actor, db, given, tc)
     T = clip.depth.shape[0]
     joints = torch.zeros(T, 51, 3)
     surface, lost, step = [], 0, 0.0

@@ -77,6 +77,8 @@ __all__ = [
     "mask_bbox",
     "replace_at_cloud",
     "score_hypotheses",
+    "background_distance",
+    "free_space_violation",
     "segment_frame",
     "select_best",
 ]
@@ -94,16 +96,55 @@ class FusionConfig:
     refine_challenger: bool = True  # also refine the best database pose when the local result wins
     score_good: float = 0.012  # confidence 1 at or below
     score_bad: float = 0.05  # confidence 0 at or above
+    #: weight of the free-space term: visible model points where the depth says "nothing here"
+    #: (over background pixels: their distance to the silhouette; in front of the observed
+    #: surface: by how much), metres, mean over the visible points (Ganapathi et al. 2012's
+    #: free-space constraint, Wei et al. 2012's silhouette term); 0 turns it off
+    free_space_weight: float = 0.0
+    #: silhouette distances below this many pixels are free (segmentation edges are ragged)
+    free_space_margin_px: float = 1.5
 
 
 class Scores(NamedTuple):
-    """score (H,) symmetric distance (metres); cloud_to_model (H,), model_to_cloud (H,) the two
-    terms; visible (H,) long count of visible vertices used."""
+    """score (H,) symmetric distance plus the weighted free-space term (metres); cloud_to_model
+    (H,), model_to_cloud (H,), free_space (H,) the terms; visible (H,) long count of visible
+    vertices used."""
 
     score: torch.Tensor
     cloud_to_model: torch.Tensor
     model_to_cloud: torch.Tensor
     visible: torch.Tensor
+    free_space: torch.Tensor | None = None
+
+
+def background_distance(mask: torch.Tensor) -> torch.Tensor:
+    """Distance (H, W) float32 in pixels from every pixel to the nearest foreground pixel of
+    mask (H, W) bool (0 on the foreground; a large value everywhere when it is empty)."""
+    import cv2
+
+    m = mask.detach().cpu().numpy()
+    if not m.any():
+        return torch.full(m.shape, float(max(m.shape)), dtype=torch.float32)
+    return torch.from_numpy(cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE))
+
+
+def free_space_violation(vertices: torch.Tensor, obs: Observation, dist_px: torch.Tensor,
+                         cfg: FusionConfig) -> torch.Tensor:
+    """Metres (..., M) by which model points vertices (..., M, 3) (model space) occupy space the
+    depth shows empty: over a background pixel, the distance to the silhouette (pixels beyond
+    ``free_space_margin_px``, times depth / f); over the person, how far they stand in front of
+    the observed surface (beyond ``occlusion_tol``). Points outside the image give 0 (unobserved).
+    ``dist_px`` (H, W) is :func:`background_distance` of the observation's mask."""
+    proj = obs.camera.project(obs.space.to_world(vertices))
+    uv = proj.pixels.round().long()
+    H, W = obs.depth.shape
+    u, v = uv[..., 0], uv[..., 1]
+    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H) & (proj.depth > 0)
+    uc, vc = u.clamp(0, W - 1), v.clamp(0, H - 1)
+    seen = obs.depth.to(vertices)[vc, uc]
+    off = (dist_px.to(vertices)[vc, uc] - cfg.free_space_margin_px).clamp_min(0) * proj.depth / obs.camera.fx
+    front = (seen - proj.depth - cfg.occlusion_tol).clamp_min(0)
+    return torch.where(inside, torch.where(seen > 0, front, off), torch.zeros_like(off)).clamp(max=cfg.cap)
 
 
 def _cloud_samples(observations: Sequence[Observation], n: int, dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -142,11 +183,16 @@ def score_hypotheses(posed: Posed, stream: torch.Tensor, observations: Sequence[
     d_c = _pair_distance(s, v[rows, j], nrm[rows, j], 0.5 * vertex_spacing).clamp(max=cfg.cap)
     c2m = (d_c * ok).sum(1) / ok.sum(1).clamp_min(1)
     m2c = torch.full_like(c2m, cfg.cap)
+    free = torch.zeros_like(c2m)
     count = torch.zeros(v.shape[0], dtype=torch.long, device=v.device)
     for b, obs in enumerate(observations):
         hs = (stream == b).nonzero().squeeze(1)
         if hs.numel() == 0 or len(obs.index) == 0:
             continue
+        if cfg.free_space_weight > 0:
+            facing = ((v[hs] - obs.camera_position.to(v)) * nrm[hs]).sum(-1) < 0
+            fs = free_space_violation(v[hs], obs, background_distance(obs.depth > 0), cfg)
+            free[hs] = (fs * facing).sum(1) / facing.sum(1).clamp_min(1)
         vis = visible_mask(v[hs], nrm[hs], obs, cfg.occlusion_tol)
         pv, pn = v[hs][vis], nrm[hs][vis]
         _, i = obs.index.nearest(pv)
@@ -156,7 +202,7 @@ def score_hypotheses(posed: Posed, stream: torch.Tensor, observations: Sequence[
         n = vis.sum(1)
         m2c[hs] = torch.where(n > 0, per / n.clamp_min(1), torch.full_like(per, cfg.cap))
         count[hs] = n
-    return Scores(c2m + m2c, c2m, m2c, count)
+    return Scores(c2m + m2c + cfg.free_space_weight * free, c2m, m2c, count, free)
 
 
 def replace_at_cloud(poses: torch.Tensor, posed: Posed, stream: torch.Tensor, observations: Sequence[Observation],

@@ -1,0 +1,76 @@
+"""The free-space term of the hypothesis score: a slow per-point twin, and what it measures
+on a rendered frame (the true pose occupies no empty space, a wrong arm does)."""
+
+import math
+
+import numpy as np
+import torch
+
+from torchtrack.sensor.render import render_depth
+from torchtrack.track import fusion as fu
+from torchtrack.track import local_opt as lo
+
+
+def _frame(body_model, m1, camera, pose):
+    with torch.no_grad():
+        v = body_model.pose_rest(m1.rest_vertices[None], pose[None], normals=False).vertices
+    depth = render_depth(v, body_model.faces, camera).depth[0]
+    mask = (depth > 0).numpy()
+    obs, _ = fu.build_observation(depth, camera, mask, lo.SpaceMap.identity(), torch.Generator().manual_seed(0))
+    return obs
+
+
+def _slow_violation(points, obs, cfg):
+    """Per point: project, nearest foreground pixel by brute force, the rule of the docstring."""
+    fg = np.argwhere(obs.depth.numpy() > 0)  # (K, 2) rows, cols
+    H, W = obs.depth.shape
+    out = []
+    for p in points:
+        pc = obs.camera.world_to_camera(p.double())
+        z = float(pc[2])
+        u = round(obs.camera.fx * float(pc[0]) / z + obs.camera.cx)
+        v = round(obs.camera.fy * float(pc[1]) / z + obs.camera.cy)
+        if not (0 <= u < W and 0 <= v < H) or z <= 0:
+            out.append(0.0)
+            continue
+        seen = float(obs.depth[v, u])
+        if seen > 0:
+            out.append(min(max(seen - z - cfg.occlusion_tol, 0.0), cfg.cap))
+        else:
+            d = float(np.sqrt(((fg - [v, u]) ** 2).sum(1)).min())
+            out.append(min(max(d - cfg.free_space_margin_px, 0.0) * z / obs.camera.fx, cfg.cap))
+    return torch.tensor(out)
+
+
+def test_free_space_matches_a_slow_twin(body_model, m1, camera):
+    from torchtrack.body import poses as named_poses
+
+    pose = named_poses.calibration_pose()[0]
+    obs = _frame(body_model, m1, camera, pose)
+    g = torch.Generator().manual_seed(3)
+    centre = obs.centroid
+    pts = centre + torch.randn(300, 3, generator=g) * torch.tensor([0.5, 0.6, 0.6])  # around and in front
+    cfg = fu.FusionConfig()
+    fast = fu.free_space_violation(pts, obs, fu.background_distance(obs.depth > 0), cfg)
+    slow = _slow_violation(pts, obs, cfg)
+    assert torch.allclose(fast, slow.to(fast), atol=1e-5)
+    assert (fast > 0).sum() > 30 and (fast == 0).sum() > 30  # both cases are exercised
+
+
+def test_free_space_penalises_an_arm_where_the_depth_is_empty(body_model, m1, camera):
+    from torchtrack.body import poses as named_poses
+    from torchtrack.body import skeleton as sk
+
+    true = named_poses.calibration_pose()[0]
+    obs = _frame(body_model, m1, camera, true)
+    wrong = true.clone()
+    wrong[sk.DOF_NAMES.index("shoulder_l_abduct")] += math.radians(60)
+    ids = lo.tracking_vertex_ids(body_model, 600)
+    tpl = lo.body_template(body_model, m1.rest_vertices.to(body_model.template), ids)
+    posed = lo.pose_body(body_model, lo.stack_templates([tpl], [0, 0]), torch.stack([true, wrong]))
+    sc = fu.score_hypotheses(posed, torch.tensor([0, 0]), [obs], fu.FusionConfig(free_space_weight=1.0))
+    assert float(sc.free_space[0]) < 0.002  # the true pose stands in its own silhouette
+    assert float(sc.free_space[1]) > 3 * float(sc.free_space[0]) + 0.002
+    off = fu.score_hypotheses(posed, torch.tensor([0, 0]), [obs], fu.FusionConfig(free_space_weight=0.0))
+    assert torch.allclose(sc.score - off.score, sc.free_space)
+    assert float(sc.score[1] - sc.score[0]) > float(off.score[1] - off.score[0])  # it separates them more
