@@ -134,8 +134,6 @@ def read_depth_png(path: str | Path, depth_scale: float = 0.001,
     """A 16-bit depth PNG -> (H, W) float32 metres; checks signature, completeness, bit depth, size.
 
     Every problem raises :class:`FrameError` naming the file (and a reason code)."""
-    import cv2
-
     path = Path(path)
     if path.is_dir():
         raise FrameError(path, "is a folder, expected a 16-bit depth PNG file", "unreadable")
@@ -149,7 +147,7 @@ def read_depth_png(path: str | Path, depth_scale: float = 0.001,
         raise FrameError(path, "not a PNG file (bad signature)", "corrupt")
     if _PNG_END not in data[-16:]:
         raise FrameError(path, "PNG is truncated (no IEND chunk at the end)", "truncated")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    img = _quiet_decode(data)
     if img is None:
         raise FrameError(path, "PNG could not be decoded (corrupted data)", "corrupt")
     if img.dtype != np.uint16:
@@ -163,6 +161,21 @@ def read_depth_png(path: str | Path, depth_scale: float = 0.001,
         raise FrameError(path, f"frame is {img.shape[1]}x{img.shape[0]} (WxH) but the camera is "
                                f"{shape[1]}x{shape[0]}", "wrong_size")
     return (img.astype(np.float32) * np.float32(depth_scale))
+
+
+def _quiet_decode(data: bytes):
+    """cv2.imdecode without OpenCV's own log lines for broken data (the error says it)."""
+    import cv2
+
+    log_ = getattr(getattr(cv2, "utils", None), "logging", None)
+    level = log_.getLogLevel() if log_ is not None else None
+    try:
+        if log_ is not None:
+            log_.setLogLevel(log_.LOG_LEVEL_SILENT)
+        return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    finally:
+        if log_ is not None:
+            log_.setLogLevel(level)
 
 
 def read_raw_depth(path: str | Path, width: int, height: int, depth_scale: float = 0.001,
