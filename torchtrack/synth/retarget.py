@@ -161,10 +161,13 @@ def source_rest(bvh: BvhData, rmap: ResolvedMap, pos: np.ndarray, A: np.ndarray)
 
 
 def _head_height(pos: np.ndarray, rest: SourceRest, rmap: ResolvedMap) -> float:
-    """Median height (file units) of the head joint above the source's lowest foot joint (nan: unmapped)."""
+    """Height (file units) of the head joint above the source's lowest foot joint (nan: unmapped): in the
+    zero pose where that is the rest posture, else the median over the motion."""
     head, feet = _indices(rmap, "head"), _indices(rmap, "foot_", "ball_")
     if not head or not feet:
         return math.nan
+    if rmap.rest_pose == "zero":
+        return float(rest.heights[head[0]] - rest.heights[feet].min())
     floor = (pos[:, feet, 2] - rest.heights[feet]).min(1)
     return float(np.median(pos[:, head[0], 2] - floor))
 

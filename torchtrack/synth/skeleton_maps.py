@@ -8,7 +8,8 @@ conversion, with or without an ``RL_BoneRoot`` above ``CC_Base_Hip``) and ``mixa
 most of a file's joint names; a user's own rig comes as a JSON file (:func:`load_skeleton_map`).
 
 JSON format (one object; only ``name`` and ``joints`` are required, every other key takes the
-:class:`SkeletonMap` default, or the value of the built-in map named by ``"base"``)::
+:class:`SkeletonMap` default, or the value of the built-in map named by ``"base"``; the ``#``
+notes below explain the keys and are not part of the file)::
 
     {
       "name": "myrig",                        # free text, shown in logs and results
