@@ -82,11 +82,13 @@ class Level:
 # move weakly observed shape components by 0.1-0.3 standard deviations (tests).
 # The first level keeps pairs up to 5 cm apart point-to-plane (the paper's 15 mm from the
 # second on): closest-point ICP converges linearly, slowest where point-to-point pairs pin
-# the mesh to wrong targets, and from the mean body the slowest direction is the body
+# the mesh to the current closest points, and with Kinect v1 noise at 2.6 m (sigma about
+# 1 cm) many pairs are beyond 15 mm. From the mean body the slowest direction is the body
 # height against the root height (the mesh must slide along the vertical surfaces of legs
-# and torso). With the feet cut off by the image border, nothing below anchors the slide:
-# a 1.91 m person stopped 3 cm high and 6 cm short within the budget at 15 mm (bench_shape
-# feet_cut without the floor prior: 12.8 mm against 4.0 mm), and the full views gain too.
+# and torso); with the feet cut off by the image border nothing below anchors the slide,
+# and a 1.91 m person stopped 3 cm high and 6 cm short within the budget at 15 mm
+# (bench_shape feet_cut without the floor prior: 12.8 mm, now 4.0 mm; noise-free data
+# converged either way). The full views gain too (two views 4.70 -> 4.45 mm).
 DEFAULT_LEVELS = (Level(300, 600, 8, 3, 0.30, 0.1, tau=0.05), Level(1000, 2500, 4, 3, 0.10, trim=4.0),
                   Level(None, None, 2, 3, 0.05, trim=4.0, mesh_weight=0.0))
 
@@ -575,14 +577,17 @@ def fit_pose(model: BodyModel, rest_vertices: torch.Tensor, pose: torch.Tensor, 
              camera: PinholeCamera, *, rounds: int = 2, iterations: int = 3, num_mesh: int | None = 500,
              num_cloud: int | None = 1000, max_distance: float = 0.1, settings: SolverSettings | None = None,
              ref_pose: torch.Tensor | None = None, face_table: torch.Tensor | None = None,
-             generator: torch.Generator | None = None) -> tuple[torch.Tensor, float]:
+             generator: torch.Generator | None = None, border_margin_px: float = 3.0,
+             depth_range: DepthRange | None = None) -> tuple[torch.Tensor, float]:
     """Pose-only ICP with the shape fixed (the tracker's local optimisation, same d_tau energy).
 
     rest_vertices (1, P, 3) the actor's rest mesh; pose (1, 31) the start (e.g. the previous
     frame); cloud: a :class:`CloudIndex` (build it once per frame) or points (N, 3) in the
     world frame of ``camera``. Each of ``rounds`` rounds re-evaluates visibility and draws
     ``num_mesh`` / ``num_cloud`` pairs, then runs ``iterations`` LM iterations
-    (:func:`~.solver.pose_gauss_newton`). Returns (pose (1, 31), final energy).
+    (:func:`~.solver.pose_gauss_newton`); mesh -> cloud pairs only from vertices at least
+    ``border_margin_px`` inside the image and inside ``depth_range`` (the data's range gate,
+    None: unknown), as in :func:`fit_shape`. Returns (pose (1, 31), final energy).
     """
     index = cloud if isinstance(cloud, CloudIndex) else CloudIndex(cloud)
     table = vertex_face_table(model.faces, model.num_vertices) if face_table is None else face_table
@@ -593,8 +598,9 @@ def fit_pose(model: BodyModel, rest_vertices: torch.Tensor, pose: torch.Tensor, 
         surf = visible_surface(out.vertices[0], out.normals[0], model.faces, camera)
         if int(surf.visible.sum()) < 10:
             raise TorchtrackError("the body is not in the camera's view")
+        observed = observed_vertices(out.vertices[0], camera, border_px=border_margin_px, depth_range=depth_range)
         pairs = find_pairs(out.vertices[0], surf, model.faces, table, index, num_mesh=num_mesh, num_cloud=num_cloud,
-                           max_distance=max_distance, tau=settings.tau, generator=generator)
+                           max_distance=max_distance, tau=settings.tau, observed=observed, generator=generator)
         pose, trace = pose_gauss_newton(model, rest_vertices, pose, [pairs], settings, iterations, ref_pose)
         energy = float(trace.energy[-1])
     return pose, energy
