@@ -25,7 +25,7 @@ forward bend for ``*_flex``, the limb moving away from the midline for
  9    head_flex           head, +X                                   [-45, 60]
 10    head_turn           head, +Z                                   [-70, 70]
 11-13 shoulder_l_*        upperarm_l: flex (-X), abduct (-Y), twist  see table
-14    elbow_l_flex        lowerarm_l, hinge from the rest geometry   [0, 145]
+14    elbow_l_flex        lowerarm_l, hinge from the rest geometry   [-45, 145]
 15    wrist_l_flex        hand_l, same hinge axis as the elbow       [-70, 70]
 16-20 right arm, mirrored
 21-23 hip_l_*             thigh_l: flex (-X), abduct (-Y), twist +Z  see table
@@ -117,7 +117,8 @@ def _limb_dofs(side: str) -> list[Dof]:
         Dof(f"shoulder_{side}_flex", _D(-60), _D(170), ((f"upperarm_{side}", "-x", 1.0),)),
         Dof(f"shoulder_{side}_abduct", _D(-40), _D(130), ((f"upperarm_{side}", f"{m}-y", 1.0),)),
         Dof(f"shoulder_{side}_twist", _D(-80), _D(80), ((f"upperarm_{side}", f"bone:upperarm_{side}", 1.0),)),
-        Dof(f"elbow_{side}_flex", _D(-10), _D(145), ((f"lowerarm_{side}", f"hinge:elbow_{side}", 1.0),)),
+        # the rest pose bends the elbow by 41 deg: -41 is a straight arm, -45 a slight hyperextension
+        Dof(f"elbow_{side}_flex", _D(-45), _D(145), ((f"lowerarm_{side}", f"hinge:elbow_{side}", 1.0),)),
         Dof(f"wrist_{side}_flex", _D(-70), _D(70), ((f"hand_{side}", f"hinge:elbow_{side}", 1.0),)),
     ]
 

@@ -63,6 +63,8 @@ class RealMotionConfig:
     db_size: int = 20_000
     surface_every: int = 5
     max_trials: int | None = None
+    #: largest distance (metres) of a window's root from its mean before the drift is removed
+    max_extent: float = 0.9
     data_root: Path | None = None
     seed: int = 0
     trackers: tuple[str, ...] = ("personalised", "baseline")
@@ -75,7 +77,8 @@ class RealMotionConfig:
 @dataclass(frozen=True)
 class RealClip:
     """One test clip: trial name, subject, actor; poses (T, 31) on the actor; joints (T, 51, 3),
-    rotations (T, 51, 3, 3) ground truth; depth (T, H, W) metres; body (T, H, W) bool."""
+    rotations (T, 51, 3, 3) ground truth; depth (T, H, W) metres; body (T, H, W) bool; treadmill:
+    whether the window's drift was removed (see :func:`_window`)."""
 
     trial: str
     subject: str
@@ -85,6 +88,7 @@ class RealClip:
     rotations: torch.Tensor
     depth: torch.Tensor
     body: torch.Tensor
+    treadmill: bool = False
 
 
 def _data_root(cfg: RealMotionConfig) -> Path:
@@ -104,14 +108,27 @@ def test_trial_files(cfg: RealMotionConfig) -> list[Path]:
     return files[: cfg.max_trials] if cfg.max_trials else files
 
 
-def _window(poses: torch.Tensor, cfg: RealMotionConfig) -> torch.Tensor:
-    """``seconds`` of poses (T, 31) from ``start``, the window's mean horizontal root position at
-    the benchmark spot (the trials walk several metres; the camera sees about 2 m)."""
-    a = int(round(cfg.start * cfg.fps))
+def _window(poses: torch.Tensor, cfg: RealMotionConfig) -> tuple[torch.Tensor, bool]:
+    """``seconds`` of poses (T, 31), and whether the walk was put on a treadmill.
+
+    The window is the one (after ``start``) whose horizontal root path is most compact, moved so
+    that its mean root position is at the benchmark spot. The camera sees about 2.5 m across
+    at 2.6 m, so a window whose root still strays more than ``max_extent`` from its mean
+    loses its linear drift (the walk on a treadmill: the feet slide, the poses stay real)."""
     n = int(round(cfg.seconds * cfg.fps))
-    q = poses[a:a + n].clone() if poses.shape[0] >= a + n else poses[-n:].clone()
+    a0 = min(int(round(cfg.start * cfg.fps)), max(0, poses.shape[0] - n))
+    xy = poses[:, :2]
+    starts = range(a0, max(a0, poses.shape[0] - n) + 1, max(1, int(cfg.fps // 2)))
+    spread = [float((xy[a:a + n] - xy[a:a + n].mean(0)).norm(dim=1).max()) for a in starts]
+    a = list(starts)[int(np.argmin(spread))]
+    q = poses[a:a + n].clone()
     q[:, :2] -= q[:, :2].mean(0)
-    return q
+    if float(q[:, :2].norm(dim=1).max()) <= cfg.max_extent:
+        return q, False
+    t = torch.linspace(-1.0, 1.0, q.shape[0], dtype=q.dtype)[:, None]
+    slope = (t * q[:, :2]).sum(0) / (t * t).sum()
+    q[:, :2] -= t * slope
+    return q, True
 
 
 def real_motion_clips(model: BodyModel, cfg: RealMotionConfig, camera: PinholeCamera):
@@ -124,12 +141,12 @@ def real_motion_clips(model: BodyModel, cfg: RealMotionConfig, camera: PinholeCa
         for a in cfg.actors:
             actor = Actor.benchmark(model, a)
             imp = import_bvh(path, model, actor.rest_vertices, fps=cfg.fps)
-            q = _window(imp.motion.poses.to(model.template), cfg)
+            q, treadmill = _window(imp.motion.poses.to(model.template), cfg)
             with torch.no_grad():
                 joints, rots = posed_joints(model, actor.rest_vertices, q)
             seed = cfg.seed * 1000 + (hash((path.stem, a)) & 0xFFF)
             render = render_clip(model, actor, q, camera, noise=KinectV1Noise(), planes=default_room(), seed=seed)
-            yield RealClip(path.stem, subject, a, q, joints, rots, render.depth, render.body_mask)
+            yield RealClip(path.stem, subject, a, q, joints, rots, render.depth, render.body_mask, treadmill)
 
 
 def _databases(model: BodyModel, cfg: RealMotionConfig):
@@ -207,6 +224,7 @@ def run_real_motion(cfg: RealMotionConfig = RealMotionConfig(), model: BodyModel
         for kind in cfg.trackers:
             db = dbs["mean"] if kind == "baseline" else dbs[clip.actor]
             row = {"trial": clip.trial, "subject": clip.subject, "actor": clip.actor, "tracker": kind,
+                   "treadmill": clip.treadmill, "min_body_pixels": int(clip.body.flatten(1).sum(1).min()),
                    **_track(kind, model, clip, db, camera, cfg)}
             out.rows.append(row)
             log.info("%s %s %s: joints %.1f mm, surface p97 %.1f mm, lost %d", kind, clip.trial, clip.actor,
