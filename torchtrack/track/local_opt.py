@@ -138,6 +138,10 @@ class SpaceMap(NamedTuple):
         return o + (model - o) / s
 
 
+#: segment_foreground's default range gate, looked up once (an Observation is made per frame)
+_SEGMENTATION_RANGE = functools.lru_cache(maxsize=1)(DepthRange.of_segmentation)
+
+
 @dataclass
 class Observation:
     """One stream's segmented frame, as the optimiser and the fusion see it.
@@ -159,7 +163,7 @@ class Observation:
     camera_position: torch.Tensor
     generator: torch.Generator
     spacing: float = 0.0
-    depth_range: DepthRange = field(default_factory=DepthRange.of_segmentation)
+    depth_range: DepthRange = field(default_factory=_SEGMENTATION_RANGE)
 
 
 def point_spacing(points: torch.Tensor, index: CloudIndex | None = None, sample: int = 64) -> float:
