@@ -39,6 +39,10 @@ def add_parser(sub) -> None:
     p.add_argument("--camera-unknown", action="store_true",
                    help="withhold the extrinsics from the trackers (they estimate the camera pose from the "
                         "depth); results are compared through each frame's reported T_cam_from_world")
+    p.add_argument("--real-motion", action="store_true",
+                   help="the real-motion track instead: CMU subjects 131 and 7 (held out of every database) on the "
+                        "actors, ours vs the Baak-style baseline (needs ../shared/data or --data)")
+    p.add_argument("--data", default=None, help="data root with cmu-mocap/ and cmu-cc/ (real-motion track)")
     p.add_argument("--surface-every", type=int, default=None,
                    help="evaluate the surface error on every n-th frame (default 10)")
     p.add_argument("--seed", type=int, default=None, help="motion and noise seed (default 0)")
@@ -59,6 +63,8 @@ def run(args) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    if getattr(args, "real_motion", False):
+        return _real_motion(args)
     cfg = BenchmarkConfig.quick() if args.quick else BenchmarkConfig()
     extra = {k: v for k, v in (("preset", args.preset), ("surface_every", args.surface_every),
                                ("seed", args.seed), ("view", getattr(args, "view", None))) if v is not None}
@@ -69,4 +75,30 @@ def run(args) -> int:
     bench = run_benchmark(factories, actors=args.actors, difficulties=args.difficulties, seconds=args.seconds,
                           cache_dir=None if args.no_cache else args.cache, out=args.out, config=cfg)
     print((bench.out / "report.md").read_text())
+    return 0
+
+
+def _real_motion(args) -> int:
+    import json
+    from pathlib import Path
+
+    from .. import bench_report
+    from ..evaluate.real_motion import RealMotionConfig, run_real_motion, summary_tables
+    from ..io_utils import atomic_write_text
+
+    base = RealMotionConfig()
+    cfg = RealMotionConfig(actors=tuple(args.actors or base.actors), seconds=args.seconds or base.seconds,
+                           view=args.view or base.view, camera_known=not args.camera_unknown,
+                           data_root=Path(args.data) if args.data else None,
+                           max_trials=2 if args.quick else None, db_size=2000 if args.quick else base.db_size)
+    res = run_real_motion(cfg)
+    clips, joints = summary_tables(res)
+    bench_report.print_table(clips, list(clips[0]))
+    bench_report.print_table(joints, list(joints[0]))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    doc = {"config": {k: str(v) for k, v in vars(cfg).items()}, "clips": clips, "per_joint": joints,
+           "rows": res.rows, "db_build_s": res.db_build_s, "total_s": res.total_s}
+    atomic_write_text(out / "real_motion.json", json.dumps(doc, indent=2) + "\n")
+    print(f"wrote {out / 'real_motion.json'} ({res.total_s:.0f} s)")
     return 0
