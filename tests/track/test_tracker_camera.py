@@ -68,3 +68,32 @@ def test_a_bumped_camera_is_noticed(body_model, m1, small_db, one_thread):
     height = float(-(r.T_cam_from_world[:3, :3].T @ r.T_cam_from_world[:3, 3])[2])
     assert height == pytest.approx(1.4, abs=0.03)
     assert np.mean(errors[-10:]) < 40.0, errors
+
+
+def test_calibrate_and_track_agree_on_the_camera_pose(body_model, m1, small_db, tmp_path, one_thread):
+    """The calibration pair and the tracked clip of one recording (same camera, no extrinsics
+    given) get the same floor; a single 16-bit PNG is a frame for calibrate."""
+    from torchtrack.cli.calibrate import load_frame
+    from torchtrack.io_utils import write_png
+    from torchtrack.sensor.camera_pose import cameras_with_pose
+    from torchtrack.synth.dataset import calibration_poses, render_clip
+
+    T = camera_from_angles(1.3, math.radians(-12), math.radians(3), position_xy=(0.0, -2.6))
+    cam = camera_preset("kinect_v1_320", T)
+    intr = cam.with_extrinsics(np.eye(4))
+    wall = Plane((0.0, -1.0, 0.0), -1.0, "wall")
+    calib = calibration_poses(body_model, m1)
+    frames = [render_clip(body_model, m1, calib[v], cam, planes=(floor_plane(0.0), wall)).depth[0]
+              for v in ("front", "back")]
+    png = tmp_path / "front.png"
+    write_png(png, (frames[0].numpy() * 1000).round().astype(np.uint16))
+    loaded, _ = load_frame(png, intr)
+    assert torch.allclose(loaded, frames[0], atol=6e-4)  # millimetre quantisation
+    cams, pose = cameras_with_pose([loaded, frames[1]], [intr, intr])
+    assert pose.source == "floor" and cams[0].has_extrinsics
+    depth, _ = _clip(body_model, m1, cam, seconds=0.2)
+    tracker = Tracker(body_model, m1, small_db, intr)
+    r = tracker.step(depth[0])
+    track_height = float(-(r.T_cam_from_world[:3, :3].T @ r.T_cam_from_world[:3, 3])[2])
+    assert abs(track_height - pose.height) < 0.01 and abs(pose.height - 1.3) < 0.02
+    assert abs(tracker.camera_pose.pitch - pose.pitch) < math.radians(0.5)
