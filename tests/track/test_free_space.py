@@ -74,3 +74,38 @@ def test_free_space_penalises_an_arm_where_the_depth_is_empty(body_model, m1, ca
     off = fu.score_hypotheses(posed, torch.tensor([0, 0]), [obs], fu.FusionConfig(free_space_weight=0.0))
     assert torch.allclose(sc.score - off.score, sc.free_space)
     assert float(sc.score[1] - sc.score[0]) > float(off.score[1] - off.score[0])  # it separates them more
+
+
+def test_limb_composites_swap_exactly_one_limb():
+    g = torch.Generator().manual_seed(0)
+    base, donors = torch.randn(31, generator=g), torch.randn(3, 31, generator=g)
+    out = fu.limb_composites(base, donors)
+    assert out.shape == (4 * 3, 31)
+    for k, dofs in enumerate(fu.LIMB_DOFS.values()):
+        for d in range(3):
+            q = out[k * 3 + d]
+            cols = torch.tensor(dofs)
+            assert torch.equal(q[cols], donors[d, cols])
+            rest = torch.ones(31, dtype=torch.bool)
+            rest[cols] = False
+            assert torch.equal(q[rest], base[rest])
+    assert sorted(i for d in fu.LIMB_DOFS.values() for i in d) == list(range(11, 31))
+
+
+def test_tracker_with_limb_hypotheses_tracks(body_model, m1, small_db, camera, one_thread):
+    from dataclasses import replace
+
+    from torchtrack.synth.dataset import render_clip
+    from torchtrack.synth.motions import generate_motion, ground_poses, take_seed
+    from torchtrack.track.tracker import Tracker, TrackerConfig
+    from torchtrack.sensor.scene import default_room
+
+    mo = generate_motion("D2", 0.7, take_seed(0, 2, "D2"), model=body_model)
+    q = ground_poses(body_model, m1.rest_vertices, mo.poses, mo.lift)
+    joints = body_model.pose_rest(m1.rest_vertices[None].expand(q.shape[0], -1, -1), q, normals=False).joints
+    depth = render_clip(body_model, m1, q, camera, planes=default_room()).depth
+    cfg = TrackerConfig()
+    cfg = replace(cfg, lookup_every=1, fusion=replace(cfg.fusion, limb_candidates=3, free_space_weight=1.0))
+    tracker = Tracker(body_model, m1, small_db, camera, cfg)
+    err = [float((tracker.step(depth[t]).joints - joints[t]).norm(dim=-1).mean()) for t in range(depth.shape[0])]
+    assert np.mean(err) < 0.04, err

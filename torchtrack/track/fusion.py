@@ -77,6 +77,8 @@ __all__ = [
     "mask_bbox",
     "replace_at_cloud",
     "score_hypotheses",
+    "limb_composites",
+    "LIMB_DOFS",
     "background_distance",
     "free_space_violation",
     "segment_frame",
@@ -103,6 +105,9 @@ class FusionConfig:
     free_space_weight: float = 0.0
     #: silhouette distances below this many pixels are free (segmentation edges are ragged)
     free_space_margin_px: float = 1.5
+    #: per-limb hypotheses: the local result with one limb (an arm or a leg) taken from each of
+    #: the ``limb_candidates`` best-scored database poses (0: whole-body hypotheses only)
+    limb_candidates: int = 0
 
 
 class Scores(NamedTuple):
@@ -242,6 +247,23 @@ def _in_image(v: torch.Tensor, n: torch.Tensor, stream: torch.Tensor,
         if hs.numel() and obs is not None:
             out[hs] = visible_mask(v[hs], n[hs], obs, 0.0, occlusion=False).to(v.dtype)
     return out
+
+
+#: DoF indices (columns of a pose (31,)) of each limb: shoulder 3 + elbow + wrist, hip 3 + knee + ankle.
+LIMB_DOFS = {"arm_l": tuple(range(11, 16)), "arm_r": tuple(range(16, 21)),
+             "leg_l": tuple(range(21, 26)), "leg_r": tuple(range(26, 31))}
+
+
+def limb_composites(base: torch.Tensor, donors: torch.Tensor) -> torch.Tensor:
+    """Poses (4 D, 31): ``base`` (31,) with one limb's DoFs (:data:`LIMB_DOFS`) replaced by those of
+    each donor (D, 31); limb-major order (all donors' left arms first)."""
+    out = []
+    for dofs in LIMB_DOFS.values():
+        q = base.expand(donors.shape[0], -1).clone()
+        idx = torch.tensor(dofs)
+        q[:, idx] = donors[:, idx]
+        out.append(q)
+    return torch.cat(out)
 
 
 def confidence_from_score(score: torch.Tensor, cfg: FusionConfig = FusionConfig()) -> torch.Tensor:

@@ -392,6 +392,13 @@ class BatchTracker:
             lst = torch.tensor(tracked, dtype=torch.long)
             q, sc, st = torch.cat([q, ls.poses]), torch.cat([sc, lsc]), torch.cat([st, lst])
             rows = torch.cat([rows, torch.arange(len(tracked))])
+            cq, cst = self._limb_hypotheses(q[:n_db], sc[:n_db], st[:n_db], tracked, ls.poses)
+            if cq.shape[0]:
+                tpl = lo.stack_templates([s.template for s in self.streams], cst)
+                posed = lo.pose_body(self.model, tpl, cq, vertex_slice=cfg.fusion.num_vertices)
+                csc = fu.score_hypotheses(posed, cst, obs, cfg.fusion, self.vertex_spacing).score
+                q, sc, st = torch.cat([q, cq]), torch.cat([sc, csc]), torch.cat([st, cst])
+                rows = torch.cat([rows, torch.full((cq.shape[0],), -1, dtype=torch.long)])
         is_local = rows >= 0
         pick = fu.select_best(sc, st, is_local, self.num_streams, cfg.fusion.switch_margin)
         challenger = fu.select_best(sc, st, torch.zeros_like(is_local), self.num_streams, 0.0,
@@ -409,6 +416,24 @@ class BatchTracker:
                 pose = q[i] if s.pose is None else unwrap_yaw(q[i][None], s.pose[None])[0]
                 out.append((b, kind, pose, int(rows[i])))
         return out
+
+    def _limb_hypotheses(self, q_db, sc_db, st_db, tracked, local_poses):
+        """Per-limb hypotheses (:func:`.fusion.limb_composites`) of the tracked streams: their local
+        result with one limb from each of their ``limb_candidates`` best database poses; (poses
+        (C, 31), streams (C,))."""
+        n = self.config.fusion.limb_candidates
+        out, owner = [], []
+        for row, b in enumerate(tracked):
+            mine = (st_db == b).nonzero().squeeze(1)
+            if n <= 0 or mine.numel() == 0:
+                continue
+            donors = q_db[mine[torch.argsort(sc_db[mine])[:n]]]
+            c = fu.limb_composites(local_poses[row], donors)
+            out.append(c)
+            owner += [b] * c.shape[0]
+        if not out:
+            return torch.zeros(0, sk.NUM_DOF, dtype=q_db.dtype), torch.zeros(0, dtype=torch.long)
+        return torch.cat(out), torch.tensor(owner, dtype=torch.long)
 
     def _refine(self, obs, cands, local):
         """Refine the candidate rows and keep the best per stream: (streams (F,), poses (F, 31),
