@@ -149,6 +149,16 @@ def test_strict_stops_at_the_first_bad_frame_and_keeps_the_frames_before(inputs,
     assert list(got["frames"]) == list(range(7)) and not got["lost"].any()
 
 
+def test_stopped_before_the_first_frame(inputs, tmp_path, monkeypatch):
+    seq = _copy_sequence(inputs["seq"], tmp_path / "damaged")
+    _damage(seq, 0, "truncated")
+    with pytest.raises(TorchtrackError, match="strict.*frame 0.*000000.png"):
+        _track(inputs, seq, tmp_path / "o1", "--strict")
+    _interrupt_at(monkeypatch, 0)
+    assert _track(inputs, inputs["seq"], tmp_path / "o2") == 130
+    assert json.loads((tmp_path / "o2" / "summary.json").read_text())["frames"] == 0
+
+
 def test_exit_codes(inputs, camera, tmp_path):
     from torchtrack.cli import main
     from torchtrack.sensor.depth_io import write_sequence
@@ -226,3 +236,14 @@ def test_checkpoint_knows_every_field_of_the_tracker_state():
 
     names = {f.name for f in dataclasses.fields(_Stream)}
     assert names == set(checkpoint.CONSTANT_FIELDS + checkpoint.TRANSIENT_FIELDS + checkpoint.SAVED_FIELDS)
+
+
+def test_bvh_is_written_in_chunks_like_write_bvh(body_model, m1, clean_run, tmp_path):
+    from torchtrack.cli.track import _write_bvh
+    from torchtrack.synth.bvh import write_bvh
+
+    poses = _load(clean_run)["pose"]
+    _write_bvh(tmp_path / "chunked.bvh", body_model, m1, poses, 30.0, chunk=7)
+    write_bvh(tmp_path / "whole.bvh", body_model, torch.from_numpy(poses), fps=30.0, rest_vertices=m1.rest_vertices)
+    assert (tmp_path / "chunked.bvh").read_text() == (tmp_path / "whole.bvh").read_text()
+    assert (clean_run / "motion.bvh").read_text() == (tmp_path / "whole.bvh").read_text()

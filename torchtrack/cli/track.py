@@ -217,7 +217,7 @@ def run(args) -> int:
         status, stopped = "stopped", exc
     finally:
         _flush(store, prog, tracker, complete=False)
-    summary = _write_outputs(out, store, prog, model, tracker, seq, args, status)
+    summary = _write_outputs(out, store, prog, model, tracker, seq, index, args, status)
     return _report(summary, out, stopped)
 
 
@@ -233,8 +233,7 @@ def _begin(store, settings: dict, tracker, resume: bool) -> _Progress:
     prog = _Progress(k=kept, position=kept * store.chunk, resumed_at=kept * store.chunk)
     if last is not None:
         restore_tracker_state(tracker, *chunk_state(last))
-        prog.position = kept * store.chunk if len(last["frames"]) == store.chunk else \
-            (kept - 1) * store.chunk + len(last["frames"])
+        prog.position = (kept - 1) * store.chunk + len(last["frames"])  # only the run's last chunk is short
         prog.resumed_at, prog.last = prog.position, arrays_to_rows(last)[-1]
     log.info("resuming %s at frame %d of the run (%d complete chunks kept)", store.out, prog.position, kept)
     return prog
@@ -329,7 +328,8 @@ def _flush(store, prog: _Progress, tracker, complete: bool) -> None:
 
 
 # ------------------------------------------------------------------------------ outputs
-def _write_outputs(out: Path, store, prog: _Progress, model, tracker, seq, args, status: str) -> dict:
+def _write_outputs(out: Path, store, prog: _Progress, model, tracker, seq, index: list[int], args,
+                   status: str) -> dict:
     """tracking.npz, the CSV tables, BVH, overlay and summary.json from the chunks on disk."""
     from ..io_utils import atomic_write_text, save_npz_checked
     from .track_store import PER_FRAME
@@ -337,6 +337,12 @@ def _write_outputs(out: Path, store, prog: _Progress, model, tracker, seq, args,
     parts: dict[str, list] = {k: [] for k in PER_FRAME}
     stage_ms: dict[str, float] = {}
     wall = 0.0
+    if not store.files():  # stopped before the first frame: nothing but the summary
+        summary = {"sequence": str(args.sequence), "status": status, "frames": 0, "tracked_frames": 0,
+                   "lost_frames": 0, "lost_by_reason": {}, "fps": None, "mean_confidence": 0.0,
+                   "run_frames": len(index)}
+        atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+        return summary
     with _Tables(out) as tables:
         for k in range(len(store.files())):
             a = store.load(k)
@@ -356,6 +362,7 @@ def _write_outputs(out: Path, store, prog: _Progress, model, tracker, seq, args,
     _write_bvh(out / "motion.bvh", model, tracker.actor, res["pose"], fps)
     _write_pictures(out, seq, res, args, fps)
     summary = _summary(res, args, tracker, stage_ms, wall, status, prog, finite)
+    summary["run_frames"] = len(index)
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
 
@@ -390,10 +397,13 @@ class _Tables:
         self._stack.__exit__(*exc)
 
 
-def _write_bvh(path: Path, model, body, poses: np.ndarray, fps: float) -> None:
-    """BVH of the tracked poses; rows without a pose (bad frames before the first tracked one)
-    take the first pose there is."""
-    from ..synth.bvh import write_bvh
+def _write_bvh(path: Path, model, body, poses: np.ndarray, fps: float, chunk: int = 1000) -> None:
+    """BVH of the tracked poses, written ``chunk`` frames at a time (memory does not grow with
+    the recording; the text equals :func:`torchtrack.synth.bvh.write_bvh`'s). Rows without a
+    pose (bad frames before the first tracked one) take the first pose there is."""
+    from ..io_utils import atomic_open
+    from ..synth.bvh import bvh_text
+    from ..synth.motions import posed_joints
 
     ok = np.isfinite(poses).all(axis=1)
     if not ok.any():
@@ -401,7 +411,19 @@ def _write_bvh(path: Path, model, body, poses: np.ndarray, fps: float) -> None:
         return
     q = poses.copy()
     q[~ok & (np.cumsum(ok) == 0)] = q[ok][0]
-    write_bvh(path, model, torch.from_numpy(q), fps=fps, rest_vertices=body.rest_vertices)
+    rest_v = body.rest_vertices.to(model.template)
+    with torch.no_grad():
+        rest = model.rest_joints(rest_v[None])[0].double().cpu().numpy()
+    with atomic_open(path) as f:
+        for s in range(0, len(q), chunk):
+            with torch.no_grad():
+                pos, rot = posed_joints(model, rest_v, torch.from_numpy(q[s:s + chunk]).to(model.template))
+            head, _, motion = bvh_text(rest, pos.double().cpu().numpy(), rot.double().cpu().numpy(),
+                                       fps).partition("\nMOTION\n")
+            frames_line, frame_time, rows = motion.split("\n", 2)
+            if s == 0:
+                f.write(f"{head}\nMOTION\nFrames: {len(q)}\n{frame_time}\n")
+            f.write(rows)
 
 
 def _depth_or_blank(seq, i: int) -> torch.Tensor:
@@ -451,6 +473,7 @@ def _summary(res: dict, args, tracker, stage_ms: dict, wall: float, status: str,
             "lost_by_reason": by_reason,
             "bad_input_frames": [{"frame": int(res["frames"][i]), "reason": str(res["lost_reason"][i]),
                                   "problem": str(res["lost_problem"][i])} for i in bad[:1000]],
+            "bad_input_frames_total": len(bad),
             "resumed_at_position": prog.resumed_at,
             "wall_s": wall, "fps": n / wall if wall > 0 else None,
             "mean_confidence": float(res["confidence"].mean()),
