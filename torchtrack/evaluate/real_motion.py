@@ -72,6 +72,8 @@ class RealMotionConfig:
     mocap: bool = True
     #: the trackers' free-space weight (:class:`torchtrack.track.fusion.FusionConfig`); None: default
     free_space_weight: float | None = None
+    #: the trackers' per-limb hypotheses (:class:`torchtrack.track.fusion.FusionConfig`); None: default
+    limb_candidates: int | None = None
 
 
 @dataclass(frozen=True)
@@ -173,6 +175,8 @@ def _track(kind: str, model, clip: RealClip, db, camera: PinholeCamera, cfg: Rea
     tc = TrackerConfig()
     if cfg.free_space_weight is not None:
         tc = replace(tc, fusion=replace(tc.fusion, free_space_weight=cfg.free_space_weight))
+    if cfg.limb_candidates is not None:
+        tc = replace(tc, fusion=replace(tc.fusion, limb_candidates=cfg.limb_candidates))
     tracker = create_tracker(kind, model, actor, db, given, tc)
     T = clip.depth.shape[0]
     joints = torch.zeros(T, 51, 3)
