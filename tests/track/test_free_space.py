@@ -30,7 +30,8 @@ def _slow_violation(points, obs, cfg):
         z = float(pc[2])
         u = round(obs.camera.fx * float(pc[0]) / z + obs.camera.cx)
         v = round(obs.camera.fy * float(pc[1]) / z + obs.camera.cy)
-        if not (0 <= u < W and 0 <= v < H) or z <= 0:
+        near, far = obs.depth_range.near, obs.depth_range.far
+        if not (0 <= u < W and 0 <= v < H) or not near <= z <= far:
             out.append(0.0)
             continue
         seen = float(obs.depth[v, u])

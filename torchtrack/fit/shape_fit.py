@@ -48,7 +48,7 @@ from .correspondences import (CloudIndex, DepthRange, Pairs, cloud_to_mesh, conc
 from .solver import BodyState, SolverSettings, lm_solve, pose_gauss_newton, posed
 
 __all__ = ["Level", "FitConfig", "FrameCloud", "FitResult", "fit_shape", "frame_cloud", "level_camera",
-           "floor_camera_pose", "front_yaw", "initial_pose", "foot_vertices", "fit_pose", "DEFAULT_LEVELS"]
+           "front_yaw", "initial_pose", "foot_vertices", "fit_pose", "DEFAULT_LEVELS"]
 
 log = logging.getLogger(__name__)
 
@@ -227,12 +227,12 @@ def frame_cloud(frame, camera: PinholeCamera | None, index: int = 0, segment_kwa
         from ..sensor.segment import segment_foreground
 
         kw = dict(segment_kwargs or {})
+        if not camera.has_extrinsics:  # no floor was found for this camera (fit_shape looked): assume none
+            kw.setdefault("floor", None)
         seg = segment_foreground(t.to(torch.float32), camera, **kw)
         if not seg.person_found:
             raise TorchtrackError(f"frame {index}: {seg.reason}; is anybody in view?")
         floor = [p for p in seg.planes if p.name == "floor"]
-        if floor and not camera.has_extrinsics:
-            world_cam = camera.with_extrinsics(floor_camera_pose(floor[0]))
         pts = world_cam.camera_to_world(seg.points.to(torch.float32))
         cloud = FrameCloud(pts, world_cam, seg.mask.nonzero(), depth_range=DepthRange.of_segmentation(kw))
         if floor:
@@ -246,28 +246,6 @@ def frame_cloud(frame, camera: PinholeCamera | None, index: int = 0, segment_kwa
                               f"got shape {tuple(t.shape)}")
     _check_cloud(cloud.points, index, min_points)
     return cloud
-
-
-def floor_camera_pose(floor) -> torch.Tensor:
-    """T_cam_from_world (4, 4) of a camera that sees the floor plane ``floor`` (camera frame,
-    n . X = d): world +Z along the floor normal, the floor at z = 0, world +Y the optical
-    axis projected onto the floor, the camera above the world origin."""
-    n = torch.tensor(floor.normal, dtype=torch.float64)
-    d = float(floor.offset)
-    if d > 0:  # orient the normal towards the camera (the camera is above the floor)
-        n, d = -n, -d
-    fwd = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
-    y = fwd - (fwd @ n) * n
-    if float(y.norm()) < 1e-6:  # looking straight down: any heading will do
-        y = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64) - n[1] * n
-    y = y / y.norm()
-    x = torch.linalg.cross(y, n)
-    R_cw = torch.stack([x, y, n])  # rows: world axes in camera coordinates -> R_world_from_cam
-    centre = torch.tensor([0.0, 0.0, -d], dtype=torch.float64)  # camera height above the floor
-    T = torch.eye(4, dtype=torch.float64)
-    T[:3, :3] = R_cw.T
-    T[:3, 3] = -R_cw.T @ centre
-    return T
 
 
 def _plane_to_world(plane, camera: PinholeCamera) -> tuple[torch.Tensor, float]:
@@ -518,6 +496,24 @@ def fit_shape(frames: Sequence, camera: PinholeCamera | Sequence[PinholeCamera |
         return _fit_shape(frames, camera, views, model, config, initial_shape, progress)
 
 
+def _cameras_with_floor(frames: list, cams: list) -> list:
+    """Depth frames whose camera lacks extrinsics get the camera pose from their floor
+    (:func:`torchtrack.sensor.camera_pose.cameras_with_pose`, as ``calibrate`` and ``track``);
+    without a floor in view they keep a level camera and no floor."""
+    from ..sensor.camera_pose import cameras_with_pose
+
+    todo = [i for i, (f, c) in enumerate(zip(frames, cams)) if c is not None and not c.has_extrinsics
+            and tuple(np.shape(f)) == c.shape]
+    if not todo or any(cams[i] != cams[todo[0]] for i in todo):
+        return cams
+    fixed, _ = cameras_with_pose([torch.as_tensor(np.asarray(frames[i]) if not isinstance(frames[i], torch.Tensor)
+                                                  else frames[i]) for i in todo], [cams[i] for i in todo])
+    out = list(cams)
+    for i, c in zip(todo, fixed):
+        out[i] = c
+    return out
+
+
 def _fit_shape(frames, camera, views, model, config, initial_shape, progress) -> FitResult:
     t0 = time.perf_counter()
     frames = list(frames)
@@ -536,6 +532,7 @@ def _fit_shape(frames, camera, views, model, config, initial_shape, progress) ->
     if model.num_components < config.num_components:
         raise TorchtrackError(f"the body model has {model.num_components} components, "
                               f"{config.num_components} requested")
+    cams = _cameras_with_floor(frames, cams)
     clouds = [frame_cloud(f, c, k, config.segment_kwargs, config.min_points)
               for k, (f, c) in enumerate(zip(frames, cams))]
     clouds = [replace(c, points=c.points.to(model.template)) for c in clouds]  # model's device and dtype

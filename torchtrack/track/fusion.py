@@ -54,6 +54,7 @@ from ..errors import TorchtrackError
 from ..fit.correspondences import CloudIndex
 from ..sensor.camera import PinholeCamera
 from .geodesic import geodesic_extrema, label_extrema
+from ..fit.correspondences import in_view
 from .local_opt import (
     Observation,
     Posed,
@@ -138,13 +139,14 @@ def free_space_violation(vertices: torch.Tensor, obs: Observation, dist_px: torc
     """Metres (..., M) by which model points vertices (..., M, 3) (model space) occupy space the
     depth shows empty: over a background pixel, the distance to the silhouette (pixels beyond
     ``free_space_margin_px``, times depth / f); over the person, how far they stand in front of
-    the observed surface (beyond ``occlusion_tol``). Points outside the image give 0 (unobserved).
+    the observed surface (beyond ``occlusion_tol``). Points outside the image or the depth range
+    give 0 (unobserved).
     ``dist_px`` (H, W) is :func:`background_distance` of the observation's mask."""
     proj = obs.camera.project(obs.space.to_world(vertices))
     uv = proj.pixels.round().long()
     H, W = obs.depth.shape
     u, v = uv[..., 0], uv[..., 1]
-    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H) & (proj.depth > 0)
+    inside = in_view(proj, obs.camera, depth_range=obs.depth_range)
     uc, vc = u.clamp(0, W - 1), v.clamp(0, H - 1)
     seen = obs.depth.to(vertices)[vc, uc]
     off = (dist_px.to(vertices)[vc, uc] - cfg.free_space_margin_px).clamp_min(0) * proj.depth / obs.camera.fx
@@ -411,10 +413,14 @@ def _drop_specks(mask: np.ndarray, min_size: int) -> np.ndarray:
 
 
 def build_observation(depth: torch.Tensor, camera: PinholeCamera, mask: np.ndarray, space: SpaceMap,
-                      generator: torch.Generator, max_points: int = 2500) -> tuple[Observation, torch.Tensor]:
+                      generator: torch.Generator, max_points: int = 2500,
+                      segment_kwargs: dict | None = None) -> tuple[Observation, torch.Tensor]:
     """Observation (model space) of depth (H, W) segmented by mask (H, W), with at most
     ``max_points`` cloud points (an even spread in pixel order) in its k-d tree; and all
-    foreground points (N, 3) in model space, in the mask's row-major pixel order."""
+    foreground points (N, 3) in model space, in the mask's row-major pixel order. The depth range
+    the segmentation kept (``segment_kwargs``' min/max_depth) marks what the camera observes."""
+    from ..fit.correspondences import DepthRange
+
     z = depth.detach().cpu().float()
     flat = torch.from_numpy(np.flatnonzero(mask))
     rays = torch.from_numpy(_rays(camera))
@@ -425,7 +431,7 @@ def build_observation(depth: torch.Tensor, camera: PinholeCamera, mask: np.ndarr
     seg_depth = torch.where(torch.from_numpy(mask), z, torch.zeros_like(z))
     index = CloudIndex(sub)
     obs = Observation(sub, index, pts.mean(0), seg_depth, camera, space, space.to_model(camera.position.float()),
-                      generator, point_spacing(sub, index))
+                      generator, point_spacing(sub, index), DepthRange.of_segmentation(segment_kwargs))
     return obs, pts
 
 

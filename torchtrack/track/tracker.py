@@ -262,7 +262,7 @@ class BatchTracker:
             s.observation, s.bbox = None, None
             return None, None
         s.bbox = fu.mask_bbox(mask)
-        ob, pts = fu.build_observation(d, cam, mask, s.space, s.generator, c.max_cloud_points)
+        ob, pts = fu.build_observation(d, cam, mask, s.space, s.generator, c.max_cloud_points, kw)
         s.observation = ob
         return ob, (mask, pts)
 
