@@ -57,8 +57,9 @@ import torch
 from ..errors import DataFileError, TorchtrackError
 from ..io_utils import load_npz_checked, save_npz_checked
 from .camera import PinholeCamera
-from .input_checks import (FRAME_FAULTS, MAX_DEPTH_M, MAX_IMAGE_SIDE, FrameError, number_field, read_json_object,
-                           camera_from_json, check_depth_frame, read_camera_json)
+from .input_checks import (FRAME_FAULTS, MAX_DEPTH_M, MAX_IMAGE_SIDE, FrameError, camera_from_json,
+                           check_depth_frame, check_npy_size, frame_ok, frame_values, number_field,
+                           read_camera_json, read_json_object)
 
 __all__ = [
     "FORMAT_NAME", "FORMAT_VERSION", "Frame", "GroundTruth", "DepthSequence", "Sequence",
@@ -221,7 +222,7 @@ def _read_stack(path: str | Path, key: str | None = None, mmap: bool = False) ->
                     raise DataFileError(path, f"npz holds {names}; say which is the depth stack (key=...)")
                 a = z[name]
         else:
-            _check_npy_size(path)
+            check_npy_size(path)
             a = np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
     except DataFileError:
         raise
@@ -238,40 +239,8 @@ def _read_stack(path: str | Path, key: str | None = None, mmap: bool = False) ->
     return a
 
 
-def _check_npy_size(path: Path) -> None:
-    """A truncated .npy names its declared and actual sizes (numpy's own error does not)."""
-    with open(path, "rb") as f:
-        try:
-            fmt = np.lib.format
-            version = fmt.read_magic(f)
-            read = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
-            shape, _, dtype = read(f)
-        except (ValueError, EOFError, SyntaxError, UnicodeDecodeError):
-            raise DataFileError(path, "not an .npy array (bad header)") from None
-        start = f.tell()
-    need = int(np.prod(shape)) * dtype.itemsize
-    have = path.stat().st_size - start
-    if dtype.hasobject:
-        raise DataFileError(path, "holds pickled Python objects, not a numeric depth array")
-    if have < need:
-        raise DataFileError(path, f"truncated: the header declares {shape} {dtype} ({need} bytes of data), "
-                                  f"the file holds {have}")
-
-
 def _stack_scale(a: np.ndarray, depth_scale: float | None) -> float:
     return depth_scale if depth_scale is not None else (0.001 if np.issubdtype(a.dtype, np.integer) else 1.0)
-
-
-def _frame_values(a: np.ndarray, source, frame: int | None) -> None:
-    """FrameError for NaN/inf or negative values in a raw frame or stack ``a``."""
-    where = "" if frame is None else f"frame {frame}: "
-    if np.issubdtype(a.dtype, np.floating):
-        bad = int(a.size - np.isfinite(a).sum())
-        if bad:
-            raise FrameError(source, f"{where}depth contains {bad} NaN/inf values; mark missing depth with 0",
-                             "non_finite", frame)
-    if not np.issubdtype(a.dtype, np.unsignedinteger) and (a < 0).any():
-        raise FrameError(source, f"{where}depth contains {int((a < 0).sum())} negative values", "negative", frame)
 
 
 def _to_metres(a: np.ndarray, scale: float) -> torch.Tensor:
@@ -290,20 +259,12 @@ def load_depth_array(path: str | Path, depth_scale: float | None = None,
     """
     a = _read_stack(path, key)
     try:
-        _frame_values(a, path, None)
+        frame_values(a, path, None)
     except FrameError as exc:
-        frames = [t for t in range(len(a)) if not _frame_ok(a[t])]
+        frames = [t for t in range(len(a)) if not frame_ok(a[t])]
         shown = ", ".join(map(str, frames[:10])) + (", ..." if len(frames) > 10 else "")
         raise DataFileError(path, f"{exc.problem} (frames {shown})") from None
     return _to_metres(a, _stack_scale(a, depth_scale))
-
-
-def _frame_ok(a: np.ndarray) -> bool:
-    try:
-        _frame_values(a, "", None)
-    except FrameError:
-        return False
-    return True
 
 
 # ------------------------------------------------------------------------ sequences
@@ -467,7 +428,7 @@ class StackSequence(ArraySequence):
     def depth(self, index: int) -> torch.Tensor:
         i = self._index(int(index))
         a = np.asarray(self._array[i])
-        _frame_values(a, self.source, i)
+        frame_values(a, self.source, i)
         return _to_metres(a, self.scale)
 
 

@@ -74,6 +74,47 @@ def check_depth_frame(depth, source: str | Path = "depth frame", frame: int | No
                                  "a saturated frame, or the wrong depth_scale", "out_of_range", frame)
 
 
+# ---------------------------------------------------------------------- stacks
+def check_npy_size(path: Path) -> None:
+    """A truncated .npy names its declared and actual sizes (numpy's own error does not)."""
+    with open(path, "rb") as f:
+        try:
+            fmt = np.lib.format
+            version = fmt.read_magic(f)
+            read = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
+            shape, _, dtype = read(f)
+        except (ValueError, EOFError, SyntaxError, UnicodeDecodeError):
+            raise DataFileError(path, "not an .npy array (bad header)") from None
+        start = f.tell()
+    need = int(np.prod(shape)) * dtype.itemsize
+    have = path.stat().st_size - start
+    if dtype.hasobject:
+        raise DataFileError(path, "holds pickled Python objects, not a numeric depth array")
+    if have < need:
+        raise DataFileError(path, f"truncated: the header declares {shape} {dtype} ({need} bytes of data), "
+                                  f"the file holds {have}")
+
+
+def frame_values(a: np.ndarray, source, frame: int | None) -> None:
+    """FrameError for NaN/inf or negative values in a raw frame or stack ``a``."""
+    where = "" if frame is None else f"frame {frame}: "
+    if np.issubdtype(a.dtype, np.floating):
+        bad = int(a.size - np.isfinite(a).sum())
+        if bad:
+            raise FrameError(source, f"{where}depth contains {bad} NaN/inf values; mark missing depth with 0",
+                             "non_finite", frame)
+    if not np.issubdtype(a.dtype, np.unsignedinteger) and (a < 0).any():
+        raise FrameError(source, f"{where}depth contains {int((a < 0).sum())} negative values", "negative", frame)
+
+
+def frame_ok(a: np.ndarray) -> bool:
+    try:
+        frame_values(a, "", None)
+    except FrameError:
+        return False
+    return True
+
+
 # ---------------------------------------------------------------------- camera files
 _CAMERA_KEYS = ("model", "convention", "name", "width", "height", "fx", "fy", "cx", "cy", "T_cam_from_world")
 _MANIFEST_KEYS = ("format", "version", "num_frames", "depth_scale", "fps", "timestamps")
