@@ -11,11 +11,13 @@ from torchtrack.track import fusion as fu
 from torchtrack.track import local_opt as lo
 
 
-def _frame(body_model, m1, camera, pose):
+def _frame(body_model, m1, camera, pose, floor=False):
+    from torchtrack.sensor.scene import floor_plane, render_scene
+
     with torch.no_grad():
         v = body_model.pose_rest(m1.rest_vertices[None], pose[None], normals=False).vertices
-    depth = render_depth(v, body_model.faces, camera).depth[0]
-    mask = (depth > 0).numpy()
+    sc = render_scene(v, body_model.faces, camera, [floor_plane(0.0)] if floor else [])
+    depth, mask = sc.depth[0], sc.body_mask[0].numpy()
     obs, _ = fu.build_observation(depth, camera, mask, lo.SpaceMap.identity(), torch.Generator().manual_seed(0))
     return obs
 
@@ -37,6 +39,9 @@ def _slow_violation(points, obs, cfg):
         seen = float(obs.depth[v, u])
         if seen > 0:
             out.append(min(max(seen - z - cfg.occlusion_tol, 0.0), cfg.cap))
+        elif obs.raw_depth is not None and float(obs.raw_depth[v, u]) > 0 and \
+                z >= float(obs.raw_depth[v, u]) - cfg.occlusion_tol:
+            out.append(0.0)
         else:
             d = float(np.sqrt(((fg - [v, u]) ** 2).sum(1)).min())
             out.append(min(max(d - cfg.free_space_margin_px, 0.0) * z / obs.camera.fx, cfg.cap))
@@ -47,7 +52,7 @@ def test_free_space_matches_a_slow_twin(body_model, m1, camera):
     from torchtrack.body import poses as named_poses
 
     pose = named_poses.calibration_pose()[0]
-    obs = _frame(body_model, m1, camera, pose)
+    obs = _frame(body_model, m1, camera, pose, floor=True)  # floor pixels: raw depth behind the points
     g = torch.Generator().manual_seed(3)
     centre = obs.centroid
     pts = centre + torch.randn(300, 3, generator=g) * torch.tensor([0.5, 0.6, 0.6])  # around and in front

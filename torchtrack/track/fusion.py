@@ -138,8 +138,10 @@ def free_space_violation(vertices: torch.Tensor, obs: Observation, dist_px: torc
                          cfg: FusionConfig) -> torch.Tensor:
     """Metres (..., M) by which model points vertices (..., M, 3) (model space) occupy space the
     depth shows empty: over a background pixel, the distance to the silhouette (pixels beyond
-    ``free_space_margin_px``, times depth / f); over the person, how far they stand in front of
-    the observed surface (beyond ``occlusion_tol``). Points outside the image or the depth range
+    ``free_space_margin_px``, times depth / f) unless the frame's raw depth there (a floor or a
+    wall the segmentation removed) lies within ``occlusion_tol`` behind the point (a foot on the
+    floor); over the person, how far they stand in front of the observed surface (beyond
+    ``occlusion_tol``). Points outside the image or the depth range
     give 0 (unobserved).
     ``dist_px`` (H, W) is :func:`background_distance` of the observation's mask."""
     proj = obs.camera.project(obs.space.to_world(vertices))
@@ -150,6 +152,9 @@ def free_space_violation(vertices: torch.Tensor, obs: Observation, dist_px: torc
     uc, vc = u.clamp(0, W - 1), v.clamp(0, H - 1)
     seen = obs.depth.to(vertices)[vc, uc]
     off = (dist_px.to(vertices)[vc, uc] - cfg.free_space_margin_px).clamp_min(0) * proj.depth / obs.camera.fx
+    if obs.raw_depth is not None:  # over a removed surface (floor, wall) the point may touch it: no evidence
+        raw = obs.raw_depth.to(vertices)[vc, uc]
+        off = torch.where((raw > 0) & (proj.depth >= raw - cfg.occlusion_tol), torch.zeros_like(off), off)
     front = (seen - proj.depth - cfg.occlusion_tol).clamp_min(0)
     return torch.where(inside, torch.where(seen > 0, front, off), torch.zeros_like(off)).clamp(max=cfg.cap)
 
@@ -431,7 +436,7 @@ def build_observation(depth: torch.Tensor, camera: PinholeCamera, mask: np.ndarr
     seg_depth = torch.where(torch.from_numpy(mask), z, torch.zeros_like(z))
     index = CloudIndex(sub)
     obs = Observation(sub, index, pts.mean(0), seg_depth, camera, space, space.to_model(camera.position.float()),
-                      generator, point_spacing(sub, index), DepthRange.of_segmentation(segment_kwargs))
+                      generator, point_spacing(sub, index), DepthRange.of_segmentation(segment_kwargs), z)
     return obs, pts
 
 

@@ -151,7 +151,8 @@ class Observation:
     projective occlusion test; camera; space (the world <-> model map); camera_position
     (3,) in model space; generator: the stream's random source for pair sampling;
     spacing: typical distance between neighbouring points of ``points`` (metres);
-    depth_range: the camera-z range the segmentation kept (default: segment_foreground's).
+    depth_range: the camera-z range the segmentation kept (default: segment_foreground's);
+    raw_depth: the frame's depth (H, W) before segmentation (None: unknown), for the free-space test.
     """
 
     points: torch.Tensor
@@ -164,6 +165,7 @@ class Observation:
     generator: torch.Generator
     spacing: float = 0.0
     depth_range: DepthRange = field(default_factory=_SEGMENTATION_RANGE)
+    raw_depth: torch.Tensor | None = None
 
 
 def point_spacing(points: torch.Tensor, index: CloudIndex | None = None, sample: int = 64) -> float:
