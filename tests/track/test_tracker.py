@@ -178,7 +178,8 @@ def test_cli_track_writes_every_output(body_model, m1, small_db, camera, clip, t
     truth_cam = camera.world_to_camera(clip.joints[5]).numpy()
     assert np.abs(data["joints_camera"][5][EV] - truth_cam[EV]).max() < 0.15
     header = (out / "joints.csv").read_text().splitlines()[0].split(",")
-    assert header[4:7] == ["pelvis_x", "pelvis_y", "pelvis_z"] or header[4].endswith("_x")
+    assert header[4:7] == [f"{sk.JOINT_NAMES[0]}_{c}" for c in "xyz"]
+    assert header[4 + 51 * 3:7 + 51 * 3] == [f"cam_{sk.JOINT_NAMES[0]}_{c}" for c in "xyz"]
     assert len(header) == 4 + 2 * 51 * 3 and header[4 + 51 * 3].startswith("cam_")
     assert np.abs(data["joints"][5][EV] - clip.joints[5][EV].numpy()).max() < 0.15
     assert len((out / "joints.csv").read_text().splitlines()) == 7

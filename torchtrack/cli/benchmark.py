@@ -90,7 +90,9 @@ def _real_motion(args) -> int:
     cfg = RealMotionConfig(actors=tuple(args.actors or base.actors), seconds=args.seconds or base.seconds,
                            view=args.view or base.view, camera_known=not args.camera_unknown,
                            data_root=Path(args.data) if args.data else None,
-                           max_trials=2 if args.quick else None, db_size=2000 if args.quick else base.db_size)
+                           max_trials=2 if args.quick else None, db_size=2000 if args.quick else base.db_size,
+                           preset=args.preset or base.preset, seed=base.seed if args.seed is None else args.seed,
+                           surface_every=args.surface_every or base.surface_every)
     res = run_real_motion(cfg)
     clips, joints = summary_tables(res)
     bench_report.print_table(clips, list(clips[0]))

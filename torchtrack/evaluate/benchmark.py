@@ -484,6 +484,10 @@ def evaluate_clip(name: str, factory: TrackerFactory, info: ClipInfo, clip: Clip
             rest = _tracker_body(tracker, info.actor).rest_vertices.to(model.template)[None]
             with torch.no_grad():
                 verts = model.pose_rest(rest, poses[t][None].to(model.template), normals=False).vertices[0]
+            if unknown is not None:  # the pose is in the tracker's own world frame
+                from ..sensor.camera import transform_points
+
+                verts = transform_points(_true_world(r, t, unknown), verts.double().cpu()).float()
         kept[t] = verts
         surface[t] = surface_error_frame(_frame_points(clip, t, cam), verts, model.faces, cfg.quantile).quantile
     gt = info.ground_truth

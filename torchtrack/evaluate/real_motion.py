@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import time
+import zlib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -146,7 +147,7 @@ def real_motion_clips(model: BodyModel, cfg: RealMotionConfig, camera: PinholeCa
             q, treadmill = _window(imp.motion.poses.to(model.template), cfg)
             with torch.no_grad():
                 joints, rots = posed_joints(model, actor.rest_vertices, q)
-            seed = cfg.seed * 1000 + (hash((path.stem, a)) & 0xFFF)
+            seed = cfg.seed * 1000 + (zlib.crc32(f"{path.stem}/{a}".encode()) & 0xFFF)
             render = render_clip(model, actor, q, camera, noise=KinectV1Noise(), planes=default_room(), seed=seed)
             yield RealClip(path.stem, subject, a, q, joints, rots, render.depth, render.body_mask, treadmill)
 

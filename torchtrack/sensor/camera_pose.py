@@ -29,7 +29,7 @@ Shapes: depth (H, W) or (K, H, W) metres (0 = no return).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -317,8 +317,9 @@ def estimate_camera_pose(depth, camera: PinholeCamera, *, stature: float | None 
                               f"{camera.width}x{camera.height}")
     rng = np.random.default_rng(config.seed)
     step = max(1, math.ceil(camera.width / config.process_width))
-    frames, intr = frames[:, ::step, ::step], camera.with_extrinsics(np.eye(4))
-    intr = intr.resized(frames.shape[2], frames.shape[1])
+    frames = frames[:, ::step, ::step]  # pixel i of the strided image is pixel i * step of the frame
+    intr = replace(camera.with_extrinsics(np.eye(4)), fx=camera.fx / step, fy=camera.fy / step,
+                   cx=camera.cx / step, cy=camera.cy / step, width=frames.shape[2], height=frames.shape[1])
     fits = [f for f in (_floor_in_frame(z, intr, config, rng) for z in frames) if f is not None]
     if fits:
         n, d, used = _combine(fits, config.agree_deg)

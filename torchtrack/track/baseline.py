@@ -92,6 +92,10 @@ class BaselineBatchTracker(BatchTracker):
         s.calibrated = False
         return s
 
+    def _camera_changed(self, s) -> None:
+        """A new world frame: the cloud-to-body scaling is measured again."""
+        s.space, s.calibrated = lo.SpaceMap.identity(s.space.scale.dtype), False
+
     def scales(self) -> list[torch.Tensor]:
         """Current model-space scale (3,) of every stream."""
         return [s.space.scale.clone() for s in self.streams]

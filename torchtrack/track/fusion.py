@@ -103,7 +103,7 @@ class FusionConfig:
     #: (over background pixels: their distance to the silhouette; in front of the observed
     #: surface: by how much), metres, mean over the visible points (Ganapathi et al. 2012's
     #: free-space constraint, Wei et al. 2012's silhouette term); 0 turns it off
-    free_space_weight: float = 0.0
+    free_space_weight: float = 1.0
     #: silhouette distances below this many pixels are free (segmentation edges are ragged)
     free_space_margin_px: float = 1.5
     #: per-limb hypotheses: the local result with one limb (an arm or a leg) taken from each of

@@ -226,8 +226,14 @@ class BatchTracker:
         no floor was seen), and check it every ``camera_check_every`` frames (a bumped camera)."""
         c = self.config
         stature = float(s.rest_vertices[:, 2].max() - s.rest_vertices[:, 2].min())
-        if s.camera_pose is None or (s.camera_pose.frames == 0 and s.camera_pose.source != "given"):
+        if s.camera_pose is None:
             self._set_camera(s, estimate_camera_pose(depth, s.intrinsics, stature=stature))
+            return
+        if s.camera_pose.frames == 0 and s.camera_pose.source != "given":  # nobody and no floor seen yet
+            quick = estimate_camera_pose(depth, s.intrinsics, stature=stature,
+                                         config=CameraPoseConfig(process_width=c.camera_check_width))
+            if quick.frames > 0:
+                self._set_camera(s, estimate_camera_pose(depth, s.intrinsics, stature=stature))
             return
         if s.camera_pose.source == "given" or c.camera_check_every <= 0 or s.frame % c.camera_check_every:
             return
@@ -235,14 +241,19 @@ class BatchTracker:
                                      config=CameraPoseConfig(process_width=c.camera_check_width))
         if quick.source == "floor" and _camera_moved(quick, s.camera_pose, c.camera_change_deg, c.camera_change_m):
             new = estimate_camera_pose(depth, s.intrinsics, stature=stature)
-            if new.source == "floor":
+            if new.source == "floor" and _camera_moved(new, s.camera_pose, c.camera_change_deg, c.camera_change_m):
                 log.info("camera pose changed (%s): %s", new.note, new.to_dict())
                 self._set_camera(s, new)
 
     def _set_camera(self, s: _Stream, pose: CameraPose) -> None:
         s.camera_pose, s.camera = pose, pose.apply(s.intrinsics)
         s.gate, s.bbox, s.centre, s.pose, s.before, s.bad, s.score_level = None, None, None, None, None, 0, None
+        s.held = None  # a held result lives in the old world frame
         s.filter.reset()
+        self._camera_changed(s)
+
+    def _camera_changed(self, s: _Stream) -> None:
+        """Hook for subclasses whose per-stream state depends on the world frame."""
 
     def _segment(self, s: _Stream, depth: torch.Tensor):
         if tuple(depth.shape) != s.intrinsics.shape:
