@@ -45,8 +45,6 @@ __all__ = ["TEST_SUBJECTS", "RealMotionConfig", "RealClip", "real_motion_clips",
 
 #: CMU subjects held out of every database: their motion is only ever a test clip.
 TEST_SUBJECTS = (131, 7)
-#: (folder under the data root, file glob) of the test trials.
-TEST_TRIALS = (("cmu-mocap", "131_*.bvh"), ("cmu-cc", "007_*.bvh"))
 
 
 @dataclass(frozen=True)
@@ -69,6 +67,9 @@ class RealMotionConfig:
     data_root: Path | None = None
     seed: int = 0
     trackers: tuple[str, ...] = ("personalised", "baseline")
+    #: the CMU subjects whose trials are the clips (default: the test subjects); a training
+    #: subject here (a validation run) is left out of the databases as well
+    subjects: tuple[int, ...] = (131, 7)
     #: databases with the shipped mocap pose set (test subjects excluded); False for an A/B
     mocap: bool = True
     #: the trackers' free-space weight (:class:`torchtrack.track.fusion.FusionConfig`); None: default
@@ -103,11 +104,14 @@ def _data_root(cfg: RealMotionConfig) -> Path:
 
 
 def test_trial_files(cfg: RealMotionConfig) -> list[Path]:
-    """The BVH files of the held-out subjects, sorted."""
+    """The BVH files of the clip subjects (``cfg.subjects``), sorted: ``cmu-mocap/<s>_*.bvh`` and
+    ``cmu-cc/<sss>_*.bvh``."""
     root = _data_root(cfg)
-    files = [p for folder, pattern in TEST_TRIALS for p in sorted((root / folder).glob(pattern))]
+    patterns = [(folder, f"{s}_*.bvh" if folder == "cmu-mocap" else f"{s:03d}_*.bvh")
+                for s in cfg.subjects for folder in ("cmu-mocap", "cmu-cc")]
+    files = [p for folder, pattern in patterns for p in sorted((root / folder).glob(pattern))]
     if not files:
-        raise TorchtrackError(f"{root}: no test trials found ({', '.join(f'{a}/{b}' for a, b in TEST_TRIALS)})")
+        raise TorchtrackError(f"{root}: no trials of subjects {list(cfg.subjects)} found")
     return files[: cfg.max_trials] if cfg.max_trials else files
 
 
@@ -158,7 +162,8 @@ def _databases(model: BodyModel, cfg: RealMotionConfig):
 
     t0 = time.perf_counter()
     first = PoseDatabase.build(model, Actor.benchmark(model, cfg.actors[0]), size=cfg.db_size, seed=cfg.seed,
-                               progress=False, mocap=cfg.mocap, exclude_subjects=TEST_SUBJECTS)
+                               progress=False, mocap=cfg.mocap,
+                               exclude_subjects=tuple(sorted({*TEST_SUBJECTS, *cfg.subjects})))
     pose_set = PoseSet(first.poses, first.lift, first.source)
     dbs = {cfg.actors[0]: first}
     for a in cfg.actors[1:]:
