@@ -247,7 +247,7 @@ def _refine_plane(pts: np.ndarray, tol: np.ndarray, nrm: np.ndarray, n: np.ndarr
 def _floor_in_frame(depth: np.ndarray, camera: PinholeCamera, cfg: CameraPoseConfig,
                     rng: np.random.Generator) -> _FloorFit | None:
     """The lowest large near-horizontal plane of one frame, or None."""
-    from .segment import _plane_extent, fit_plane_ransac
+    from .segment import plane_extent, fit_plane_ransac
 
     pts, tol, nrm = _frame_points(depth, camera, cfg)
     total = len(pts)
@@ -273,7 +273,7 @@ def _floor_in_frame(depth: np.ndarray, camera: PinholeCamera, cfg: CameraPoseCon
         if inl.sum() < cfg.min_fraction * total:
             return None
         below = np.count_nonzero(pts @ n - d < -3 * tol) / total
-        spans = _plane_extent(pts[inl][:: max(1, int(inl.sum()) // 20000)], n)
+        spans = plane_extent(pts[inl][:: max(1, int(inl.sum()) // 20000)], n)
         if below <= cfg.max_below and spans[0] >= cfg.min_extent:
             return _FloorFit(n, d, int(inl.sum()), total)
         keep &= ~inl                            # a table top or a wall patch: look further

@@ -40,7 +40,7 @@ from ..errors import TorchtrackError
 from .camera import PinholeCamera
 from .scene import Plane, floor_plane
 
-__all__ = ["Segmentation", "segment_foreground", "fit_plane_ransac"]
+__all__ = ["Segmentation", "segment_foreground", "fit_plane_ransac", "plane_extent"]
 
 
 class Segmentation(NamedTuple):
@@ -113,7 +113,7 @@ def fit_plane_ransac(points: np.ndarray, tol, rng: np.random.Generator, *, iters
     return nb, db, np.abs(_dot3(points, nb) - db) < tol
 
 
-def _plane_extent(points: np.ndarray, n: np.ndarray) -> tuple[float, float]:
+def plane_extent(points: np.ndarray, n: np.ndarray) -> tuple[float, float]:
     """(smaller, larger) 5th-95th percentile spans of points (M, 3) along the two in-plane
     principal axes."""
     if len(points) < 10:
@@ -218,7 +218,7 @@ def segment_foreground(depth: torch.Tensor, camera: PinholeCamera, *, min_depth:
             break
         p, t, tri = sample()
         fit = fit_plane_ransac(p, t, rng, triplets=tri)
-        if fit is None or _plane_extent(p[fit[2]], fit[0])[0] < min_plane_extent:
+        if fit is None or plane_extent(p[fit[2]], fit[0])[0] < min_plane_extent:
             break
         remove(Plane(tuple(fit[0].tolist()), fit[1], "background"))
     thr = np.maximum(depth_jump, depth_jump_rel * z * z).astype(np.float32)
@@ -337,6 +337,6 @@ def _floor_in_camera(floor, camera, points, tol, triplets, max_tilt, min_extent,
     if fit is None:
         return None
     n, d, inl = fit
-    if _plane_extent(points[inl], n)[0] < min_extent:
+    if plane_extent(points[inl], n)[0] < min_extent:
         return None
     return Plane(tuple(n.tolist()), d, "floor")

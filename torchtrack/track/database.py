@@ -53,7 +53,7 @@ from ..errors import DataFileError, TorchtrackError
 from ..io_utils import load_npz_checked, save_npz_checked
 from . import depth_descriptor as dd
 from . import features as ft
-from .database_file import _DB_NDIM, _check_db_arrays, _db_config, _index_from_bytes
+from .database_file import DB_NDIM, check_db_arrays, db_config, index_from_bytes
 from .index import FeatureIndex
 
 log = logging.getLogger(__name__)
@@ -478,8 +478,8 @@ class PoseDatabase:
     @classmethod
     def load(cls, path: str | os.PathLike, model, actor) -> "PoseDatabase":
         """Load a database file, refusing one made for another actor, model or feature version."""
-        a = load_npz_checked(path, _DB_NDIM, what="pose database")
-        _check_db_arrays(path, a, model)
+        a = load_npz_checked(path, DB_NDIM, what="pose database")
+        check_db_arrays(path, a, model)
         if int(a["format_version"]) != DB_FORMAT_VERSION:
             raise DataFileError(path, f"pose database format {int(a['format_version'])}, "
                                       f"this torchtrack reads {DB_FORMAT_VERSION}")
@@ -500,9 +500,9 @@ class PoseDatabase:
         t = lambda k: torch.from_numpy(a[k].copy())  # noqa: E731
         db = cls(t("poses"), t("features"), t("origins"), t("frame_yaw"), t("lift"), t("source"), t("vertex_ids"),
                  t("weights"), t("rest_root"), name, checksum, str(a["model_checksum"]), str(a["frame"]),
-                 str(a["index_kind"]), _db_config(path, a))
+                 str(a["index_kind"]), db_config(path, a))
         if "index_bytes" in a:
-            db.index = _index_from_bytes(path, a["index_bytes"], db.index_kind, db.size)
+            db.index = index_from_bytes(path, a["index_bytes"], db.index_kind, db.size)
         else:
             db.index = FeatureIndex.build(db.features, db.index_kind)
         version = int(a["descriptor_version"]) if "descriptor_version" in a else 0
@@ -514,7 +514,7 @@ class PoseDatabase:
             db.descriptors, db.desc_vertex_ids = t("descriptors"), t("desc_vertex_ids")
             db.desc_mean, db.desc_basis = t("desc_mean"), t("desc_basis")
             if "desc_index_bytes" in a:
-                db.desc_index = _index_from_bytes(path, a["desc_index_bytes"], db.index_kind, db.size)
+                db.desc_index = index_from_bytes(path, a["desc_index_bytes"], db.index_kind, db.size)
             else:
                 db.desc_index = FeatureIndex.build(db._project(dd.dequantise(db.descriptors)), db.index_kind)
         return db

@@ -15,7 +15,7 @@ from .index import FeatureIndex
 
 
 #: Arrays of a database file and their number of dimensions.
-_DB_NDIM = {"format_version": 0, "feature_version": 0, "poses": 2, "features": 2, "origins": 2, "frame_yaw": 1,
+DB_NDIM = {"format_version": 0, "feature_version": 0, "poses": 2, "features": 2, "origins": 2, "frame_yaw": 1,
             "lift": 1, "source": 1, "vertex_ids": 1, "weights": 1, "rest_root": 1, "actor_name": 0,
             "actor_checksum": 0, "model_checksum": 0, "frame": 0, "index_kind": 0, "config_json": 0}
 _DB_TEXT = ("actor_name", "actor_checksum", "model_checksum", "frame", "index_kind", "config_json")
@@ -24,7 +24,7 @@ _DB_ROWS = {"poses": ((sk.NUM_DOF,), True), "features": ((None,), True), "origin
             "frame_yaw": ((), True), "lift": ((), True), "source": ((), False), "descriptors": ((None,), False)}
 
 
-def _check_db_arrays(path, a: dict, model) -> None:
+def check_db_arrays(path, a: dict, model) -> None:
     """Clear errors for a database file's arrays: text fields, dtypes, one row per pose in
     every per-pose array, finite values, feature vertices inside the body model."""
     for key in _DB_TEXT:
@@ -59,7 +59,7 @@ def _check_db_arrays(path, a: dict, model) -> None:
             raise DataFileError(path, f"pose database {key} must be finite floats ({size},), got {x.dtype} {x.shape}")
 
 
-def _db_config(path, a: dict) -> dict:
+def db_config(path, a: dict) -> dict:
     try:
         config = json.loads(str(a["config_json"]))
     except json.JSONDecodeError as exc:
@@ -69,7 +69,7 @@ def _db_config(path, a: dict) -> dict:
     return config
 
 
-def _index_from_bytes(path, data: np.ndarray, kind: str, size: int) -> FeatureIndex:
+def index_from_bytes(path, data: np.ndarray, kind: str, size: int) -> FeatureIndex:
     """A stored faiss index, checked to hold one entry per pose."""
     try:
         index = FeatureIndex.from_bytes(data, kind)
