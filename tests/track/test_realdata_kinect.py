@@ -49,9 +49,9 @@ def test_track_real_kinect_frames(body_model, one_thread):
                    if r.vertices is not None else float("nan"))
     print(f"\nreal Kinect v1 frames: {sum(lost)} of {len(lost)} lost; surface error p97 per frame "
           f"{', '.join(f'{v:.0f}' for v in p97)} mm (median {np.nanmedian(p97):.1f} mm)")
-    # The goal is none lost (issue 12); this tracker does not reach it yet on these frames, which
-    # are seconds apart (each one a re-acquisition) and upper-body only. The bounds below are what
-    # it reaches with a margin, so that a regression shows; the figures go to the README.
+    # The frames are seconds apart (each one close to a re-acquisition) and upper-body only: the
+    # database lookup stands the unseen feet under the body (tracker._standing_feet); measured
+    # 0 of 12 lost, median surface p97 49 mm (41-398 mm per frame).
     assert len(found) == len(files) and all(found)  # the person is segmented in every frame
-    assert sum(lost) <= 10
-    assert np.nanmedian(p97) < 150.0
+    assert sum(lost) == 0
+    assert np.nanmedian(p97) < 70.0

@@ -315,6 +315,8 @@ class BatchTracker:
             found = fu.extrema_points(mask, pts, camera_yaw(s.camera), cfg.geodesic_max_pixels, cfg.geodesic_max_edge)
             if found is None:
                 continue
+            if bool(mask[-1].any()):  # cut by the bottom border: the feet are not what the extrema found
+                found = (self._standing_feet(b, found[0], obs[b]), found[1])
             rows = [found[0]]
             if s.held is not None and s.pose is not None:
                 ref = s.space.to_model(effector_joint_points(s.held.joints[None])[0])
@@ -358,6 +360,22 @@ class BatchTracker:
                            keep_jacobian=True)
         sc = fu.score_hypotheses(st.posed, torch.tensor(tracked), obs, cfg.fusion, self.vertex_spacing).score
         return tracked, st, sc
+
+    def _standing_feet(self, b: int, points: torch.Tensor, obs: lo.Observation) -> torch.Tensor:
+        """Effector points (5, 3) with the two feet replaced by those of the standing rest pose
+        under the cloud, facing the camera: for a body cut by the bottom of the image, whose
+        lowest geodesic extrema lie on the cut, not on the feet (unobserved, so a prior)."""
+        rest = self.streams[b].template.rest_joints[0]
+        feet = [sk.JOINT_NAMES.index(n) for n in sk.END_EFFECTORS[3:]]
+        off = (rest[feet] - rest[0]).to(points)
+        yaw = camera_yaw(self.streams[b].camera)
+        c, s_ = math.cos(yaw), math.sin(yaw)
+        x, y = c * off[:, 0] - s_ * off[:, 1], s_ * off[:, 0] + c * off[:, 1]
+        out = points.clone()
+        out[3:, 0] = obs.centroid[0].to(points) + x
+        out[3:, 1] = obs.centroid[1].to(points) + y
+        out[3:, 2] = rest[feet, 2].to(points)
+        return out
 
     def _standing(self, b: int, obs: lo.Observation) -> torch.Tensor:
         """Standing calibration poses at the cloud (Y, 31), facing the camera and turned by the
