@@ -143,3 +143,22 @@ def test_given_pose():
     assert pose.height == pytest.approx(0.9) and math.degrees(pose.pitch) == pytest.approx(-5)
     d = pose.to_dict()
     assert d["source"] == "given" and d["pitch_deg"] == pytest.approx(-5, abs=1e-3)
+
+
+def test_refresh_keeps_an_agreeing_pose_and_takes_a_moved_floor():
+    from torchtrack.sensor.camera_pose import refresh_camera_pose
+
+    first = camera_preset("kinect_v1_320", camera_from_angles(1.2, math.radians(-20)))
+    moved = camera_preset("kinect_v1_320", camera_from_angles(1.5, math.radians(-28)))
+    intr = first.with_extrinsics(np.eye(4))
+    d1 = render_planes(first, [floor_plane(0.0)])[0]
+    d2 = render_planes(moved, [floor_plane(0.0)])[0]
+    pose = refresh_camera_pose(None, d1, intr, 0)
+    assert pose.source == "floor" and pose.height == pytest.approx(1.2, abs=0.01)
+    assert refresh_camera_pose(pose, d1, intr, 30) is None          # same floor: no restart
+    assert refresh_camera_pose(pose, d2, intr, 31) is None          # not a check frame
+    new = refresh_camera_pose(pose, d2, intr, 60)
+    assert new is not None and new.height == pytest.approx(1.5, abs=0.01)
+    given = camera_pose_of(first)
+    assert refresh_camera_pose(given, d2, intr, 60) is None         # a given pose is never replaced
+    assert refresh_camera_pose(pose, d2, intr, 60, every=0) is None

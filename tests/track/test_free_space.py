@@ -6,7 +6,6 @@ import math
 import numpy as np
 import torch
 
-from torchtrack.sensor.render import render_depth
 from torchtrack.track import fusion as fu
 from torchtrack.track import local_opt as lo
 
@@ -115,3 +114,17 @@ def test_tracker_with_limb_hypotheses_tracks(body_model, m1, small_db, camera, o
     tracker = Tracker(body_model, m1, small_db, camera, cfg)
     err = [float((tracker.step(depth[t]).joints - joints[t]).norm(dim=-1).mean()) for t in range(depth.shape[0])]
     assert np.mean(err) < 0.04, err
+
+
+def test_limb_hypotheses_take_the_best_scored_donors_of_each_stream():
+    g = torch.Generator().manual_seed(1)
+    q_db = torch.randn(6, 31, generator=g)
+    st_db = torch.tensor([0, 0, 0, 1, 1, 1])
+    sc_db = torch.tensor([0.3, 0.1, 0.2, 0.05, 0.5, 0.04])
+    local = torch.randn(2, 31, generator=g)
+    poses, owner = fu.limb_hypotheses(q_db, sc_db, st_db, [0, 1], local, 2)
+    assert poses.shape == (16, 31) and owner.tolist() == [0] * 8 + [1] * 8
+    assert torch.equal(poses[:8], fu.limb_composites(local[0], q_db[[1, 2]]))
+    assert torch.equal(poses[8:], fu.limb_composites(local[1], q_db[[5, 3]]))
+    none, who = fu.limb_hypotheses(q_db, sc_db, st_db, [0, 1], local, 0)
+    assert none.shape == (0, 31) and who.numel() == 0

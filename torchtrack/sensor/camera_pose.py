@@ -40,7 +40,7 @@ from .camera import PinholeCamera
 from .scene import Plane
 
 __all__ = ["CameraPose", "CameraPoseConfig", "estimate_camera_pose", "camera_pose_of",
-           "camera_from_angles", "cameras_with_pose", "floor_transform", "up_in_camera", "pitch_roll", "SOURCES"]
+           "camera_from_angles", "cameras_with_pose", "camera_moved", "refresh_camera_pose", "floor_transform", "up_in_camera", "pitch_roll", "SOURCES"]
 
 #: Where a camera pose came from.
 SOURCES = ("given", "floor", "level-fallback")
@@ -378,3 +378,41 @@ def cameras_with_pose(frames, cameras: list[PinholeCamera], *, stature: float | 
     if not pose.floor_known:
         return list(cameras), pose
     return [pose.apply(c) if i in todo else c for i, c in enumerate(cameras)], pose
+
+
+def camera_moved(a: CameraPose, b: CameraPose, max_deg: float, max_m: float) -> bool:
+    """Whether pose ``a`` disagrees with ``b`` on the floor: the angle between their world up
+    directions (camera frame) above ``max_deg`` or their heights apart by more than ``max_m``;
+    a floor found where ``b`` had none counts as a change."""
+    if not b.floor_known:
+        return True
+    ua, ub = up_in_camera(a.T_cam_from_world), up_in_camera(b.T_cam_from_world)
+    angle = math.degrees(math.acos(max(-1.0, min(1.0, float(ua @ ub)))))
+    return angle > max_deg or abs(a.height - b.height) > max_m
+
+
+def refresh_camera_pose(current: CameraPose | None, depth, camera: PinholeCamera, frame: int, *,
+                        stature: float | None = None, every: int = 30, check_width: int = 160,
+                        change_deg: float = 3.0, change_m: float = 0.08) -> CameraPose | None:
+    """The camera pose a stream should switch to at ``frame``, or None to keep ``current``.
+
+    No pose yet: the estimate of this frame. A fallback that saw nobody and no floor: the full
+    estimate as soon as a quick one (at ``check_width`` pixels) sees something. Every ``every``
+    frames (0: never) an estimated pose is checked at ``check_width`` pixels and replaced when
+    the quick and then the full estimate both find a floor that moved (:func:`camera_moved`);
+    a given pose is never replaced."""
+    quick_cfg = CameraPoseConfig(process_width=check_width)
+    if current is None:
+        return estimate_camera_pose(depth, camera, stature=stature)
+    if current.source == "given":
+        return None
+    if current.frames == 0:  # nobody and no floor seen yet
+        quick = estimate_camera_pose(depth, camera, stature=stature, config=quick_cfg)
+        return estimate_camera_pose(depth, camera, stature=stature) if quick.frames > 0 else None
+    if every <= 0 or frame % every:
+        return None
+    quick = estimate_camera_pose(depth, camera, stature=stature, config=quick_cfg)
+    if quick.source != "floor" or not camera_moved(quick, current, change_deg, change_m):
+        return None
+    new = estimate_camera_pose(depth, camera, stature=stature)
+    return new if new.source == "floor" and camera_moved(new, current, change_deg, change_m) else None

@@ -79,6 +79,7 @@ __all__ = [
     "replace_at_cloud",
     "score_hypotheses",
     "limb_composites",
+    "limb_hypotheses",
     "LIMB_DOFS",
     "background_distance",
     "free_space_violation",
@@ -203,7 +204,8 @@ def score_hypotheses(posed: Posed, stream: torch.Tensor, observations: Sequence[
             continue
         if cfg.free_space_weight > 0:
             facing = ((v[hs] - obs.camera_position.to(v)) * nrm[hs]).sum(-1) < 0
-            fs = free_space_violation(v[hs], obs, background_distance(obs.depth > 0), cfg)
+            dist = obs.background_px if obs.background_px is not None else background_distance(obs.depth > 0)
+            fs = free_space_violation(v[hs], obs, dist, cfg)
             free[hs] = (fs * facing).sum(1) / facing.sum(1).clamp_min(1)
         vis = visible_mask(v[hs], nrm[hs], obs, cfg.occlusion_tol)
         pv, pn = v[hs][vis], nrm[hs][vis]
@@ -271,6 +273,25 @@ def limb_composites(base: torch.Tensor, donors: torch.Tensor) -> torch.Tensor:
         q[:, idx] = donors[:, idx]
         out.append(q)
     return torch.cat(out)
+
+
+def limb_hypotheses(q_db: torch.Tensor, sc_db: torch.Tensor, st_db: torch.Tensor, tracked: Sequence[int],
+                    local_poses: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-limb hypotheses of the tracked streams ``tracked`` (L,) with local results
+    local_poses (L, 31): each with one limb from each of its ``n`` best-scored database poses
+    q_db (D, 31), scores sc_db (D,), streams st_db (D,) (:func:`limb_composites`); returns
+    (poses (C, 31), streams (C,))."""
+    out, owner = [], []
+    for row, b in enumerate(tracked):
+        mine = (st_db == b).nonzero().squeeze(1)
+        if n <= 0 or mine.numel() == 0:
+            continue
+        c = limb_composites(local_poses[row], q_db[mine[torch.argsort(sc_db[mine])[:n]]])
+        out.append(c)
+        owner += [b] * c.shape[0]
+    if not out:
+        return torch.zeros(0, q_db.shape[-1], dtype=q_db.dtype), torch.zeros(0, dtype=torch.long)
+    return torch.cat(out), torch.tensor(owner, dtype=torch.long)
 
 
 def confidence_from_score(score: torch.Tensor, cfg: FusionConfig = FusionConfig()) -> torch.Tensor:
@@ -436,7 +457,8 @@ def build_observation(depth: torch.Tensor, camera: PinholeCamera, mask: np.ndarr
     seg_depth = torch.where(torch.from_numpy(mask), z, torch.zeros_like(z))
     index = CloudIndex(sub)
     obs = Observation(sub, index, pts.mean(0), seg_depth, camera, space, space.to_model(camera.position.float()),
-                      generator, point_spacing(sub, index), DepthRange.of_segmentation(segment_kwargs), z)
+                      generator, point_spacing(sub, index), DepthRange.of_segmentation(segment_kwargs), z,
+                      background_distance(seg_depth > 0))
     return obs, pts
 
 

@@ -152,7 +152,8 @@ class Observation:
     (3,) in model space; generator: the stream's random source for pair sampling;
     spacing: typical distance between neighbouring points of ``points`` (metres);
     depth_range: the camera-z range the segmentation kept (default: segment_foreground's);
-    raw_depth: the frame's depth (H, W) before segmentation (None: unknown), for the free-space test.
+    raw_depth: the frame's depth (H, W) before segmentation (None: unknown), for the free-space test;
+    background_px: distance (H, W) in pixels to the nearest person pixel (None: computed on use).
     """
 
     points: torch.Tensor
@@ -166,6 +167,7 @@ class Observation:
     spacing: float = 0.0
     depth_range: DepthRange = field(default_factory=_SEGMENTATION_RANGE)
     raw_depth: torch.Tensor | None = None
+    background_px: torch.Tensor | None = None
 
 
 def point_spacing(points: torch.Tensor, index: CloudIndex | None = None, sample: int = 64) -> float:

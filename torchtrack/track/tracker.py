@@ -64,7 +64,7 @@ from ..body import skeleton as sk
 from ..errors import TorchtrackError
 from ..runtime import torch_threads
 from ..sensor.camera import PinholeCamera
-from ..sensor.camera_pose import CameraPose, CameraPoseConfig, camera_pose_of, estimate_camera_pose, up_in_camera
+from ..sensor.camera_pose import CameraPose, camera_pose_of, refresh_camera_pose
 from . import fusion as fu
 from . import local_opt as lo
 from .features import camera_yaw, effector_joint_points, side_swap_permutations
@@ -222,28 +222,17 @@ class BatchTracker:
         return self._outputs(run, obs, final, t, lap, t_start)
 
     def _update_camera(self, s: _Stream, depth: torch.Tensor) -> None:
-        """Estimate the camera pose from the depth when none is known yet (again while nobody and
-        no floor was seen), and check it every ``camera_check_every`` frames (a bumped camera)."""
+        """The camera pose from the depth when none is known, checked every ``camera_check_every``
+        frames for a bumped camera (:func:`torchtrack.sensor.camera_pose.refresh_camera_pose`)."""
         c = self.config
-        stature = float(s.rest_vertices[:, 2].max() - s.rest_vertices[:, 2].min())
-        if s.camera_pose is None:
-            self._set_camera(s, estimate_camera_pose(depth, s.intrinsics, stature=stature))
-            return
-        if s.camera_pose.frames == 0 and s.camera_pose.source != "given":  # nobody and no floor seen yet
-            quick = estimate_camera_pose(depth, s.intrinsics, stature=stature,
-                                         config=CameraPoseConfig(process_width=c.camera_check_width))
-            if quick.frames > 0:
-                self._set_camera(s, estimate_camera_pose(depth, s.intrinsics, stature=stature))
-            return
-        if s.camera_pose.source == "given" or c.camera_check_every <= 0 or s.frame % c.camera_check_every:
-            return
-        quick = estimate_camera_pose(depth, s.intrinsics, stature=stature,
-                                     config=CameraPoseConfig(process_width=c.camera_check_width))
-        if quick.source == "floor" and _camera_moved(quick, s.camera_pose, c.camera_change_deg, c.camera_change_m):
-            new = estimate_camera_pose(depth, s.intrinsics, stature=stature)
-            if new.source == "floor" and _camera_moved(new, s.camera_pose, c.camera_change_deg, c.camera_change_m):
+        new = refresh_camera_pose(s.camera_pose, depth, s.intrinsics, s.frame,
+                                  stature=float(s.rest_vertices[:, 2].max() - s.rest_vertices[:, 2].min()),
+                                  every=c.camera_check_every, check_width=c.camera_check_width,
+                                  change_deg=c.camera_change_deg, change_m=c.camera_change_m)
+        if new is not None:
+            if s.camera_pose is not None:
                 log.info("camera pose changed (%s): %s", new.note, new.to_dict())
-                self._set_camera(s, new)
+            self._set_camera(s, new)
 
     def _set_camera(self, s: _Stream, pose: CameraPose) -> None:
         s.camera_pose, s.camera = pose, pose.apply(s.intrinsics)
@@ -421,7 +410,8 @@ class BatchTracker:
             lst = torch.tensor(tracked, dtype=torch.long)
             q, sc, st = torch.cat([q, ls.poses]), torch.cat([sc, lsc]), torch.cat([st, lst])
             rows = torch.cat([rows, torch.arange(len(tracked))])
-            cq, cst = self._limb_hypotheses(q[:n_db], sc[:n_db], st[:n_db], tracked, ls.poses)
+            cq, cst = fu.limb_hypotheses(q[:n_db], sc[:n_db], st[:n_db], tracked, ls.poses,
+                                         cfg.fusion.limb_candidates)
             if cq.shape[0]:
                 tpl = lo.stack_templates([s.template for s in self.streams], cst)
                 posed = lo.pose_body(self.model, tpl, cq, vertex_slice=cfg.fusion.num_vertices)
@@ -445,24 +435,6 @@ class BatchTracker:
                 pose = q[i] if s.pose is None else unwrap_yaw(q[i][None], s.pose[None])[0]
                 out.append((b, kind, pose, int(rows[i])))
         return out
-
-    def _limb_hypotheses(self, q_db, sc_db, st_db, tracked, local_poses):
-        """Per-limb hypotheses (:func:`.fusion.limb_composites`) of the tracked streams: their local
-        result with one limb from each of their ``limb_candidates`` best database poses; (poses
-        (C, 31), streams (C,))."""
-        n = self.config.fusion.limb_candidates
-        out, owner = [], []
-        for row, b in enumerate(tracked):
-            mine = (st_db == b).nonzero().squeeze(1)
-            if n <= 0 or mine.numel() == 0:
-                continue
-            donors = q_db[mine[torch.argsort(sc_db[mine])[:n]]]
-            c = fu.limb_composites(local_poses[row], donors)
-            out.append(c)
-            owner += [b] * c.shape[0]
-        if not out:
-            return torch.zeros(0, sk.NUM_DOF, dtype=q_db.dtype), torch.zeros(0, dtype=torch.long)
-        return torch.cat(out), torch.tensor(owner, dtype=torch.long)
 
     def _refine(self, obs, cands, local):
         """Refine the candidate rows and keep the best per stream: (streams (F,), poses (F, 31),
@@ -581,17 +553,6 @@ class BatchTracker:
             s.held = res
         s.frame += 1
         return res
-
-
-def _camera_moved(a: CameraPose, b: CameraPose, max_deg: float, max_m: float) -> bool:
-    """Whether two camera poses disagree on the floor: the angle between their world up
-    directions (camera frame) above ``max_deg`` or their heights apart by more than ``max_m``;
-    a floor found where there was none counts as a change."""
-    if not b.floor_known:
-        return True
-    ua, ub = up_in_camera(a.T_cam_from_world), up_in_camera(b.T_cam_from_world)
-    angle = math.degrees(math.acos(max(-1.0, min(1.0, float(ua @ ub)))))
-    return angle > max_deg or abs(a.height - b.height) > max_m
 
 
 def _merge_rows(state: lo.GNState, extra: lo.GNState, rows: torch.Tensor, keep_jacobian: bool = False) -> lo.GNState:
