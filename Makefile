@@ -4,12 +4,14 @@ PYTHON ?= python3
 TORCH_SPEC ?= torch==2.13.0
 PIP := $(PYTHON) -m pip
 DEMO_OUT ?= out/demo
+# Extras installed by `setup`; CI adds the optional ones (`EXTRAS=dev,test-extras`).
+EXTRAS ?= dev
 
 .PHONY: setup demo test test-slow bench
 
 setup:
 	@$(PYTHON) -c "import torch" 2>/dev/null || $(PIP) install "$(TORCH_SPEC)"
-	$(PIP) install -q -e ".[dev]"
+	$(PIP) install -q -e ".[$(EXTRAS)]"
 
 demo: setup
 	$(PYTHON) -m torchtrack demo --out $(DEMO_OUT)
