@@ -519,6 +519,13 @@ def _pick_image_frame(results: Sequence[ClipResult]) -> int:
     return int(torch.nan_to_num(spread, nan=-1.0).argmax())
 
 
+def clip_image(clip: ClipData, results: Sequence[ClipResult], info: ClipInfo,
+               kept: Mapping[str, Mapping[int, torch.Tensor]]) -> dict:
+    """The distance-image arrays of a clip (see :func:`_distance_image`) at the frame where the
+    trackers' surface errors differ most: what :func:`run_benchmark` keeps for the first clips."""
+    return _distance_image(clip, _pick_image_frame(results), info, kept)
+
+
 # ------------------------------------------------------------------------ orchestration
 @dataclass
 class BenchmarkResult:
@@ -596,7 +603,7 @@ def run_benchmark(trackers: Mapping[str, TrackerFactory], actors: Sequence[str] 
                      1e3 * float(r.joint.mean), r.fps)
         results.extend(clip_results)
         if i < cfg.image_clips:
-            img = _distance_image(clip, _pick_image_frame(clip_results), info, kept)
+            img = clip_image(clip, clip_results, info, kept)
             images.append({"actor": a, "difficulty": d, **img})
         timings["evaluate_s"] += time.perf_counter() - t0
     timings["total_s"] = time.perf_counter() - t_all
