@@ -1,0 +1,1 @@
+"""Exports of tracking results: glTF, standard joint sets, per-joint confidence, smoothing."""
