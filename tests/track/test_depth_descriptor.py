@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from torchtrack.track import depth_descriptor as dd
+from torchtrack.track.features import posed_effectors
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 G = dd.DEFAULT_GRID
@@ -80,7 +81,7 @@ def test_vertex_subset_lbs_equals_full_skinning(body_model, m1, gen):
     q = sample_poses(4, gen)
     q[:, :3] = torch.tensor([0.2, -0.1, 0.05])
     full = body_model.pose_rest(m1.rest_vertices[None], q, normals=False).vertices[:, ids]
-    torch.testing.assert_close(dd._posed_vertices(body_model, m1.rest_vertices[None], q, ids), full,
+    torch.testing.assert_close(posed_effectors(body_model, m1.rest_vertices[None], q, ids)[0], full,
                                atol=1e-5, rtol=0)
 
 

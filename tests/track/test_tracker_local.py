@@ -56,16 +56,6 @@ def test_nearest_rows_equals_brute_force(gen):
     assert torch.equal(lo.nearest_rows(x, y), torch.cdist(x, y).argmin(-1))
 
 
-def test_fast_kinematics_equals_model(body_model, gen):
-    rest = body_model.rest_joints(body_model.actor_vertices("M2")[None]).expand(5, -1, -1)
-    q = _random_pose(gen, 5)
-    k_ref, E_ref = body_model._kinematics(rest, q)
-    k, E = lo.fast_kinematics(body_model)(rest, q)
-    assert torch.allclose(k.positions, k_ref.positions, atol=1e-6)
-    assert torch.allclose(k.rotations, k_ref.rotations, atol=1e-6)
-    assert torch.allclose(E, E_ref, atol=1e-6)
-
-
 def test_pose_body_matches_pose_rest_and_jacobian(body_model, template, gen):
     actor, ids, tpl = template
     q = _random_pose(gen, 3)
@@ -78,7 +68,7 @@ def test_pose_body_matches_pose_rest_and_jacobian(body_model, template, gen):
     assert float(cos.median()) > 0.995
     jac = body_model.pose_jacobian_rest(actor.rest_vertices[None].expand(3, -1, -1), q, ids).vertices_pose
     assert torch.allclose(posed.jacobian, jac, atol=1e-5)
-    full = lo.kin.blend_skin(actor.rest_vertices[None].expand(3, -1, -1), posed.transforms, body_model.dense_weights)
+    full = body_model.skin(actor.rest_vertices[None].expand(3, -1, -1), posed.transforms)
     assert torch.allclose(full, ref.vertices, atol=1e-5)
 
 

@@ -44,19 +44,23 @@ def cross3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
 
 
+def skew(w: torch.Tensor) -> torch.Tensor:
+    """Cross-product matrices (..., 3, 3) of vectors (..., 3): ``skew(w) @ x = w x x``."""
+    x, y, z = w.unbind(-1)
+    zero = torch.zeros_like(x)
+    return torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(*w.shape[:-1], 3, 3)
+
+
 def axis_rotations(axes: torch.Tensor, angles: torch.Tensor) -> torch.Tensor:
     """Rodrigues rotations about unit ``axes`` (n, 3) by ``angles`` (B, n) -> (B, n, 3, 3).
 
     R = cos(t) I + sin(t) [a]x + (1 - cos(t)) a a^T, which needs exactly unit axes.
     """
-    x, y, z = axes.unbind(-1)
-    zero = torch.zeros_like(x)
-    K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(-1, 3, 3)
     aaT = axes[:, :, None] * axes[:, None, :]
     s = torch.sin(angles)[..., None, None]
     c = torch.cos(angles)[..., None, None]
     eye = torch.eye(3, dtype=angles.dtype, device=angles.device)
-    return c * eye + s * K + (1 - c) * aaT
+    return c * eye + s * skew(axes) + (1 - c) * aaT
 
 
 def local_rotations(slot_rotations: torch.Tensor, joint_slots: torch.Tensor) -> torch.Tensor:
@@ -85,13 +89,15 @@ class SkeletonIndex(NamedTuple):
     rotating (R,) joint ids, topologically ordered, rotating[0] = root;
     levels: per depth of the reduced tree, (positions in ``rotating``, parent positions);
     rotation_source (J,) position of the nearest rotating ancestor-or-self;
-    position_source (J,) position of the nearest rotating strict ancestor (0 for the root).
+    position_source (J,) position of the nearest rotating strict ancestor (0 for the root);
+    root: the root's joint id (``rotating[0]``, as a Python int).
     """
 
     rotating: torch.Tensor
     levels: list[tuple[torch.Tensor, torch.Tensor]]
     rotation_source: torch.Tensor
     position_source: torch.Tensor
+    root: int = 0
 
 
 def skeleton_index(parents: tuple[int, ...], rotating: list[int]) -> SkeletonIndex:
@@ -118,18 +124,7 @@ def skeleton_index(parents: tuple[int, ...], rotating: list[int]) -> SkeletonInd
     J = len(parents)
     return SkeletonIndex(torch.tensor(rotating), levels,
                          torch.tensor([nearest(j, False) for j in range(J)]),
-                         torch.tensor([nearest(j, True) for j in range(J)]))
-
-
-def global_rotations(local: torch.Tensor, index: SkeletonIndex) -> torch.Tensor:
-    """Global rotations (B, R, 3, 3) of the rotating joints from their local rotations (B, R, 3, 3).
-
-    Level by level: every joint of a level takes its parent's (already final) rotation.
-    """
-    R = local.clone()
-    for members, par in index.levels[1:]:
-        R.index_copy_(1, members, matmul3(R.index_select(1, par), local.index_select(1, members)))
-    return R
+                         torch.tensor([nearest(j, True) for j in range(J)]), rotating[0])
 
 
 def place_joints(R_rot: torch.Tensor, rest: torch.Tensor, root_position: torch.Tensor,
@@ -148,22 +143,33 @@ def place_joints(R_rot: torch.Tensor, rest: torch.Tensor, root_position: torch.T
                           + matvec3(R_rot.index_select(1, par), o_rot.index_select(1, members) - o_par))
     src = index.position_source
     g = g_rot.index_select(1, src) + matvec3(R_rot.index_select(1, src), rest - o_rot.index_select(1, src))
-    root_joint = int(index.rotating[0])
-    g[:, root_joint] = g_rot[:, 0]
+    g[:, index.root] = g_rot[:, 0]
     return g
 
 
 def forward_kinematics(local: torch.Tensor, rest_joints: torch.Tensor, translation: torch.Tensor,
                        index: SkeletonIndex) -> Kinematics:
-    """Global transforms of all J joints.
+    """Global transforms of all J joints (the one forward kinematics of the package).
 
     local (B, R, 3, 3) local rotations of the rotating joints; rest_joints (B, J, 3);
-    translation (B, 3) of the root.
+    translation (B, 3) of the root. Level by level over the rotating joints (every joint
+    of a level takes its parent's final rotation and position), then every joint placed
+    from its nearest rotating strict ancestor: g_j = g_a + R_a (o_j - o_a). In-place level
+    updates with ``@`` are the fastest form at tracking batch sizes on the CPU.
     """
-    R_rot = global_rotations(local, index)
-    root_position = rest_joints[:, index.rotating[0]] + translation
-    g = place_joints(R_rot, rest_joints, root_position, index)
-    return Kinematics(R_rot.index_select(1, index.rotation_source), g)
+    Rg = torch.empty_like(local)
+    Rg[:, 0] = local[:, 0]
+    o = rest_joints[:, index.rotating]
+    g = torch.empty_like(o)
+    g[:, 0] = o[:, 0] + translation
+    for members, parents in index.levels[1:]:
+        Rp = Rg[:, parents]
+        Rg[:, members] = Rp @ local[:, members]
+        g[:, members] = g[:, parents] + (Rp @ (o[:, members] - o[:, parents])[..., None])[..., 0]
+    src = index.position_source
+    joints = g[:, src] + (Rg[:, src] @ (rest_joints - o[:, src])[..., None])[..., 0]
+    joints[:, index.root] = g[:, 0]
+    return Kinematics(Rg[:, index.rotation_source], joints)
 
 
 def skinning_transforms(kin: Kinematics, rest_joints: torch.Tensor) -> torch.Tensor:
@@ -172,18 +178,25 @@ def skinning_transforms(kin: Kinematics, rest_joints: torch.Tensor) -> torch.Ten
     return torch.cat([kin.rotations, t[..., None]], -1)
 
 
+def blend_transforms(transforms: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Per-vertex blended transforms (B, P, 3, 4) of joint transforms (B, J, 3, 4), weights (P, J)."""
+    B, J = transforms.shape[:2]
+    return (weights @ transforms.reshape(B, J, 12)).reshape(B, -1, 3, 4)
+
+
 def blend_skin(rest_vertices: torch.Tensor, transforms: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """Linear blend skinning: rest vertices (B, P, 3), transforms (B, J, 3, 4), dense weights (P, J)."""
-    B, J = transforms.shape[:2]
-    M = (weights @ transforms.reshape(B, J, 12)).reshape(B, -1, 3, 4)
+    M = blend_transforms(transforms, weights)
     return matvec3(M[..., :3], rest_vertices) + M[..., 3]
 
 
 _GATHER_MAX_BATCH = 16
 
 
-def vertex_face_table(faces: torch.Tensor, num_vertices: int) -> torch.Tensor:
-    """Incident faces per vertex (P, D) long, padded with F (an index past the last face)."""
+def vertex_face_table(faces: torch.Tensor, num_vertices: int, pad: int | None = None) -> torch.Tensor:
+    """Incident faces per vertex (P, D) long (D = the largest valence), padded with ``pad``
+    (default F, an index past the last face, which :func:`vertex_normals` relies on; -1 for
+    tables read as "no face")."""
     F = faces.shape[0]
     vert = faces.reshape(-1)
     face = torch.arange(F, device=faces.device).repeat_interleave(3)
@@ -192,7 +205,8 @@ def vertex_face_table(faces: torch.Tensor, num_vertices: int) -> torch.Tensor:
     counts = torch.bincount(vert, minlength=num_vertices)
     start = torch.cumsum(counts, 0) - counts
     slot = torch.arange(vert.shape[0], device=faces.device) - start[vert]
-    table = torch.full((num_vertices, int(counts.max())), F, dtype=torch.long, device=faces.device)
+    width = max(int(counts.max()) if counts.numel() else 0, 1)
+    table = torch.full((num_vertices, width), F if pad is None else pad, dtype=torch.long, device=faces.device)
     table[vert, slot] = face
     return table
 

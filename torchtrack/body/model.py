@@ -25,6 +25,21 @@ class BodyOutput(NamedTuple):
     rotations: torch.Tensor
 
 
+class PosedVertices(NamedTuple):
+    """A posed vertex subset of B bodies (what :meth:`BodyModel.pose_vertices` returns):
+    vertices (B, V, 3); normals (B, V, 3) the given rest normals turned by the blended
+    skinning rotation and renormalised (standard LBS normals), or None; kinematics: global
+    joint rotations (B, J, 3, 3) and positions (B, J, 3); transforms (B, R, 3, 4) the skinning
+    transforms of the R rotating joints (:meth:`BodyModel.skin` applies them to any vertices);
+    jacobian (B, V, 3, 31) d vertices / d pose, or None."""
+
+    vertices: torch.Tensor
+    normals: torch.Tensor | None
+    kinematics: kin.Kinematics
+    transforms: torch.Tensor
+    jacobian: torch.Tensor | None
+
+
 class BodyJacobian(NamedTuple):
     """Derivatives of posed vertices/joints: vertices_shape (B, V, 3, S), vertices_pose (B, V, 3, 31),
     joints_shape (B, J, 3, S), joints_pose (B, J, 3, 31). Shape terms are None for explicit rest meshes.
@@ -102,7 +117,7 @@ class BodyModel(nn.Module):
         for d, (idx, par) in enumerate(index.levels):
             self.register_buffer(f"_level{d}_idx", idx, persistent=False)
             self.register_buffer(f"_level{d}_par", par, persistent=False)
-        self._num_levels = d + 1
+        self._num_levels, self._root = d + 1, index.root
         self.register_buffer("rotating_slots", joint_slots[index.rotating])
         # slot_of_rotating[r, s] = 1 when slot s rotates rotating joint r
         self.register_buffer("slot_of_rotating", (self.slot_rotating[None] == torch.arange(len(rot_joints))[:, None]).float())
@@ -131,7 +146,7 @@ class BodyModel(nn.Module):
     @property
     def skeleton_index(self) -> kin.SkeletonIndex:
         levels = [(getattr(self, f"_level{d}_idx"), getattr(self, f"_level{d}_par")) for d in range(self._num_levels)]
-        return kin.SkeletonIndex(self.rotating, levels, self.rotation_source, self.position_source)
+        return kin.SkeletonIndex(self.rotating, levels, self.rotation_source, self.position_source, self._root)
 
     # ----------------------------------------------------------------- shape
     def _regress(self, vertices: torch.Tensor) -> torch.Tensor:
@@ -168,7 +183,7 @@ class BodyModel(nn.Module):
     # ----------------------------------------------------------------- pose
     def _kinematics(self, rest_joints: torch.Tensor, pose: torch.Tensor) -> tuple[kin.Kinematics, torch.Tensor]:
         angles = pose @ self.coupling.T.to(pose.dtype)
-        E = kin.axis_rotations(self._unit_axes(pose.dtype), angles)
+        E = kin.axis_rotations(self.unit_slot_axes(pose.dtype), angles)
         local = kin.local_rotations(E, self.rotating_slots)
         return kin.forward_kinematics(local, rest_joints, pose[:, :3], self.skeleton_index), E
 
@@ -178,12 +193,62 @@ class BodyModel(nn.Module):
         rest_joints, pose = _broadcast(rest_joints, pose)
         return self._kinematics(rest_joints, pose)[0]
 
+    def _transforms(self, k: kin.Kinematics, joints0: torch.Tensor) -> torch.Tensor:
+        """Skinning transforms (B, R, 3, 4) of the rotating joints (a fixed joint's transform equals
+        its rotating source's, so skinning needs those only)."""
+        rot = self.rotating
+        return kin.skinning_transforms(kin.Kinematics(k.rotations[:, rot], k.positions[:, rot]), joints0[:, rot])
+
+    def pose_transforms(self, rest_joints: torch.Tensor, pose: torch.Tensor) -> tuple[kin.Kinematics, torch.Tensor]:
+        """Joint kinematics (rotations (B, J, 3, 3), positions (B, J, 3)) of rest joints (B|1, J, 3)
+        posed by pose (B, 31), and the rotating joints' skinning transforms (B, R, 3, 4) for :meth:`skin`."""
+        rest_joints, pose = _broadcast(rest_joints, pose)
+        k = self._kinematics(rest_joints, pose)[0]
+        return k, self._transforms(k, rest_joints)
+
+    def skin(self, rest_vertices: torch.Tensor, transforms: torch.Tensor,
+             vertex_ids: torch.Tensor | None = None) -> torch.Tensor:
+        """Linear blend skinning (the one of the package): rest positions (B, V, 3) of vertices
+        ``vertex_ids`` (V,) (None: all P) moved by rotating-joint transforms (B, R, 3, 4)
+        (:attr:`PosedVertices.transforms`) -> (B, V, 3)."""
+        w = self._rotating_weights_only(transforms.dtype)
+        return kin.blend_skin(rest_vertices, transforms, w if vertex_ids is None else w[vertex_ids])
+
+    def pose_vertices(self, rest_vertices: torch.Tensor, pose: torch.Tensor, vertex_ids: torch.Tensor | None = None,
+                      jacobian: bool = False, rest_joints: torch.Tensor | None = None,
+                      rest_normals: torch.Tensor | None = None) -> PosedVertices:
+        """Pose vertices ``vertex_ids`` (V,) (None: all P) of B bodies with poses (B, 31): one
+        forward kinematics pass, skinning of those vertices only and, with ``jacobian``, their
+        analytic pose Jacobian (the terms of :meth:`pose_jacobian_rest`).
+
+        rest_vertices (B|1, V, 3) the rest positions of those vertices; rest_joints (B|1, J, 3)
+        (default: regressed from rest_vertices, which then must be the whole mesh);
+        rest_normals (B|1, V, 3) unit rest normals to turn with the skinning (optional).
+        """
+        if rest_joints is None:
+            if vertex_ids is not None:
+                raise ValueError("pose_vertices needs rest_joints for a vertex subset")
+            rest_joints = self.rest_joints(rest_vertices)
+        pose = _broadcast(rest_vertices, pose)[1]
+        rest_joints, pose = _broadcast(rest_joints, pose)
+        B = pose.shape[0]
+        rest_v = rest_vertices.expand(B, -1, -1)
+        k, E = self._kinematics(rest_joints, pose)
+        T = self._transforms(k, rest_joints)
+        w = self._rotating_weights_only(pose.dtype)
+        A = kin.blend_transforms(T, w if vertex_ids is None else w[vertex_ids])  # (B, V, 3, 4)
+        v = kin.matvec3(A[..., :3], rest_v) + A[..., 3]
+        n = None
+        if rest_normals is not None:
+            n = kin.matvec3(A[..., :3], rest_normals.expand(B, -1, -1))
+            n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        jac = self._pose_terms(rest_v, rest_joints, k, E, vertex_ids)[0] if jacobian else None
+        return PosedVertices(v, n, k, T, jac)
+
     def _skin(self, rest_vertices: torch.Tensor, joints0: torch.Tensor, k: kin.Kinematics,
               normals: bool) -> BodyOutput:
         """Skin rest vertices (B, P, 3) with the kinematics of rest joints (B, J, 3)."""
-        rot = self.rotating  # a fixed joint's skinning transform equals its rotating source's
-        T = kin.skinning_transforms(kin.Kinematics(k.rotations[:, rot], k.positions[:, rot]), joints0[:, rot])
-        v = kin.blend_skin(rest_vertices, T, self._rotating_weights_only(rest_vertices.dtype))
+        v = self.skin(rest_vertices, self._transforms(k, joints0))
         n = kin.vertex_normals(v, self.faces, self.vertex_faces) if normals else torch.zeros_like(v)
         return BodyOutput(v, n, k.positions, k.rotations)
 
@@ -247,17 +312,7 @@ class BodyModel(nn.Module):
         for pos in range(2):
             prefix.append(kin.matmul3(prefix[-1], padded[:, slots[:, pos]]))
         pre = torch.stack(prefix, 2)[:, self.slot_joint, self.slot_pos]  # (B, n, 3, 3)
-        return kin.matvec3(pre, self._unit_axes(E.dtype))
-
-    def _dense_weights(self, dtype) -> torch.Tensor:
-        """Skin weights as a dense (P, J) matrix; rebuilt in dtype so that duplicate
-        influences add up exactly as in the sparse Jacobian path."""
-        if dtype == torch.float32:
-            return self.dense_weights
-        P = self.num_vertices
-        rows = torch.arange(P, device=self.skin_joints.device)[:, None].expand_as(self.skin_joints)
-        return torch.zeros(P, self.dense_weights.shape[1], dtype=dtype, device=self.skin_joints.device).index_put_(
-            (rows, self.skin_joints), self.skin_weights.to(dtype), accumulate=True)
+        return kin.matvec3(pre, self.unit_slot_axes(E.dtype))
 
     def _rotating_weights(self, dtype) -> tuple[torch.Tensor, torch.Tensor]:
         """Skin weights per rotating joint (P, R) and their subtree sums (P, R), summed in dtype."""
@@ -275,10 +330,11 @@ class BodyModel(nn.Module):
         return torch.zeros(self.num_vertices, self.rotating.shape[0], dtype=dtype, device=src.device).index_put_(
             (rows, src), self.skin_weights.to(dtype), accumulate=True)
 
-    def _unit_axes(self, dtype) -> torch.Tensor:
-        """Slot axes (n, 3), re-normalised in the working dtype (Rodrigues needs exact unit axes)."""
-        a = self.slot_axes.to(dtype)
-        return a / a.norm(dim=-1, keepdim=True)
+    def unit_slot_axes(self, dtype=torch.float32) -> torch.Tensor:
+        """Rotation axes of the slots (n, 3) in ``dtype``, normalised in float64 (Rodrigues needs
+        exact unit axes)."""
+        a = self.slot_axes.double()
+        return (a / a.norm(dim=-1, keepdim=True)).to(dtype)
 
     def _pose_terms(self, rest_v, joints0, k, E, idx):
         """d/d pose of vertices (B, V, 3, 31) and joints (B, J, 3, 31).
@@ -294,7 +350,7 @@ class BodyModel(nn.Module):
         R = self.rotating.shape[0]
         omega = self._slot_axes_world(k, E)  # (B, n, 3)
         # M[b, c, r, i, d] = sum over the slots s of r: C_sd [w_s]x[i, c]
-        M = torch.einsum("rs,sd,bsic->bcrid", self.slot_of_rotating.to(dt), self.coupling.to(dt), _skew(omega))
+        M = torch.einsum("rs,sd,bsic->bcrid", self.slot_of_rotating.to(dt), self.coupling.to(dt), kin.skew(omega))
         R_rot, pivot = k.rotations[:, self.rotating], k.positions[:, self.rotating]  # (B, R, 3, 3), (B, R, 3)
         t_rot = pivot - kin.matvec3(R_rot, joints0[:, self.rotating])
         # With x the rest vertex, m_r = sum_a anc[a, r] w_a (R_a x + t_a), so the whole term is one
@@ -344,13 +400,6 @@ class BodyModel(nn.Module):
         for c in range(3):
             jv = jv + Rbar[..., c, None] * Dv[None, :, None, c]
         return jv, dg
-
-
-def _skew(w: torch.Tensor) -> torch.Tensor:
-    """Cross-product matrices (..., 3, 3) of vectors (..., 3)."""
-    x, y, z = w.unbind(-1)
-    zero = torch.zeros_like(x)
-    return torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(*w.shape[:-1], 3, 3)
 
 
 def _broadcast(a: torch.Tensor, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -32,7 +32,7 @@ def urdf_joint_names(model: BodyModel) -> list[str]:
 def to_urdf(model: BodyModel, rest_joints: torch.Tensor, name: str = "torchtrack_body") -> str:
     """URDF text for rest joints (J, 3) of one body (e.g. ``model.shape_rest_joints(shape)[0]``)."""
     o = rest_joints.detach().double().cpu()
-    axes = model._unit_axes(torch.float64).cpu()
+    axes = model.unit_slot_axes(torch.float64).cpu()
     lines = ['<?xml version="1.0"?>', f'<robot name="{name}">', '  <link name="world"/>']
     parent = "world"
     for k, axis in enumerate(("1 0 0", "0 1 0", "0 0 1")):

@@ -48,7 +48,6 @@ from dataclasses import dataclass
 
 import torch
 
-from ..body.kinematics import skinning_transforms
 from ..errors import TorchtrackError
 from . import features as ft
 
@@ -208,21 +207,6 @@ def cloud_descriptors(clouds, origins: torch.Tensor, yaw: float | torch.Tensor,
     return torch.stack(rows)
 
 
-def _posed_vertices(model, rest_vertices: torch.Tensor, poses: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
-    """Posed vertices (B, V, 3) of ``ids`` of a rest mesh (1, P, 3) under poses (B, 31): joints-only
-    FK, then LBS of those vertices by the rotating joints (as ``BodyModel.pose_rest`` does)."""
-    joints0 = model.rest_joints(rest_vertices)
-    k = ft.actor_kinematics(model, joints0, poses)
-    rot = model.rotating
-    T = skinning_transforms(type(k)(k.rotations[:, rot], k.positions[:, rot]),
-                            joints0.expand_as(k.positions)[:, rot])                  # (B, R, 3, 4)
-    w = model._rotating_weights(poses.dtype)[0][ids]                                 # (V, R)
-    B, R = T.shape[:2]
-    M = (w @ T.reshape(B, R, 12)).reshape(B, -1, 3, 4)
-    v0 = rest_vertices[0, ids]
-    return (M[..., :3] @ v0[:, :, None])[..., 0] + M[..., 3]
-
-
 def pose_descriptors(model, rest_vertices: torch.Tensor, poses: torch.Tensor, origins: torch.Tensor,
                      yaw: torch.Tensor, vertex_ids: torch.Tensor, grid: DescriptorGrid = DEFAULT_GRID,
                      radius: float = 0.0, chunk: int = 2048) -> torch.Tensor:
@@ -234,7 +218,7 @@ def pose_descriptors(model, rest_vertices: torch.Tensor, poses: torch.Tensor, or
     ids = vertex_ids.to(poses.device)
     out = []
     for i in range(0, poses.shape[0], chunk):
-        v = _posed_vertices(model, rest, poses[i:i + chunk], ids)
+        v = ft.posed_effectors(model, rest, poses[i:i + chunk], ids)[0]
         out.append(points_descriptor(v, origins[i:i + chunk].to(v), yaw[i:i + chunk].to(v), grid, radius=radius))
     return torch.cat(out) if out else poses.new_zeros(0, grid.size)
 

@@ -36,7 +36,7 @@ from typing import NamedTuple
 import torch
 
 from ..body import skeleton as sk
-from ..body.kinematics import Kinematics, skinning_transforms
+from ..body.kinematics import Kinematics
 from ..errors import TorchtrackError
 from .geodesic import EFFECTOR_LABELS
 
@@ -104,18 +104,13 @@ def actor_kinematics(model, rest_joints: torch.Tensor, poses: torch.Tensor) -> K
 def posed_effectors(model, rest_vertices: torch.Tensor, poses: torch.Tensor,
                     vertex_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Posed positions (B, V, 3) of vertices ``vertex_ids`` (V,) of rest meshes (B|1, P, 3)
-    under poses (B, 31), and the posed joints (B, J, 3): joints-only FK, then LBS of those
-    V vertices only. The points equal ``model.pose_rest(rest_vertices, poses).vertices[:, vertex_ids]``.
+    under poses (B, 31), and the posed joints (B, J, 3) (:meth:`BodyModel.pose_vertices`: one
+    FK pass, then LBS of those V vertices only). The points equal ``model.pose_rest(rest_vertices, poses).vertices[:, vertex_ids]``.
     """
     rest_vertices = rest_vertices.to(poses)
-    joints0 = model.rest_joints(rest_vertices)
-    k = actor_kinematics(model, joints0, poses)
-    T = skinning_transforms(k, joints0.expand_as(k.positions))            # (B, J, 3, 4)
     ids = vertex_ids.to(poses.device)
-    w = model.dense_weights[ids].to(poses.dtype)                          # (V, J)
-    M = torch.einsum("vj,bjk->bvk", w, T.reshape(*T.shape[:2], 12)).reshape(poses.shape[0], -1, 3, 4)
-    v0 = rest_vertices[:, ids].expand(poses.shape[0], -1, -1)
-    return (M[..., :3] @ v0[..., None])[..., 0] + M[..., 3], k.positions
+    out = model.pose_vertices(rest_vertices[:, ids], poses, ids, rest_joints=model.rest_joints(rest_vertices))
+    return out.vertices, out.kinematics.positions
 
 
 def effector_points(model, rest_vertices: torch.Tensor, poses: torch.Tensor,

@@ -61,7 +61,6 @@ from ..sensor.camera import PinholeCamera
 
 __all__ = [
     "BodyTemplate",
-    "FastKinematics",
     "GNResult",
     "GNState",
     "LocalOptConfig",
@@ -72,7 +71,6 @@ __all__ = [
     "body_template",
     "cat_states",
     "farthest_point_order",
-    "fast_kinematics",
     "gauss_newton",
     "gn_iterate",
     "gn_start",
@@ -183,20 +181,19 @@ def point_spacing(points: torch.Tensor, index: CloudIndex | None = None, sample:
 class BodyTemplate(NamedTuple):
     """Per-actor data for fast posing of the tracking vertices: rest_points (B|1, M, 3) the rest
     mesh at the tracking vertices, rest_joints (B|1, J, 3), ids (M,) tracking vertex ids,
-    rest_normals (B|1, M, 3) unit normals of the rest mesh there, weights (M, J) dense skin
-    weights there."""
+    rest_normals (B|1, M, 3) unit normals of the rest mesh there."""
 
     rest_points: torch.Tensor
     rest_joints: torch.Tensor
     ids: torch.Tensor
     rest_normals: torch.Tensor
-    weights: torch.Tensor
 
 
 class Posed(NamedTuple):
     """Tracking vertices of B bodies: vertices (B, M, 3), unit normals (B, M, 3), joints
-    (B, J, 3), skinning transforms (B, J, 3, 4) (to skin the full mesh without another
-    kinematics pass), vertex pose Jacobian (B, M, 3, 31) or None."""
+    (B, J, 3), skinning transforms (B, R, 3, 4) of the rotating joints (``BodyModel.skin``
+    skins the full mesh with them without another kinematics pass), vertex pose Jacobian
+    (B, M, 3, 31) or None."""
 
     vertices: torch.Tensor
     normals: torch.Tensor
@@ -245,7 +242,7 @@ def body_template(model, rest_vertices: torch.Tensor, ids: torch.Tensor) -> Body
     rest = rest_vertices.to(model.template)[None]
     ids = ids.to(rest.device)
     normals = kin.vertex_normals(rest, model.faces)[:, ids]
-    return BodyTemplate(rest[:, ids], model.rest_joints(rest), ids, normals, model.dense_weights[ids])
+    return BodyTemplate(rest[:, ids], model.rest_joints(rest), ids, normals)
 
 
 def stack_templates(templates: Sequence[BodyTemplate], index: Sequence[int] | torch.Tensor | None = None
@@ -255,104 +252,23 @@ def stack_templates(templates: Sequence[BodyTemplate], index: Sequence[int] | to
     if index is not None:
         templates = [templates[int(i)] for i in index]
     cat = lambda f: torch.cat([getattr(t, f) for t in templates])
-    return BodyTemplate(cat("rest_points"), cat("rest_joints"), templates[0].ids, cat("rest_normals"),
-                        templates[0].weights)
-
-
-class FastKinematics:
-    """Forward kinematics of a :class:`BodyModel` with its index tables resolved once.
-
-    The same maths as ``model._kinematics`` (coupling -> slot rotations (Rodrigues) ->
-    local rotations -> global rotations and joint placement level by level), written with
-    in-place level updates instead of re-deriving gather indices on every call; it is
-    about 2.5x faster at tracking batch sizes and equal to the body model's result
-    (``tests/track/test_tracker_local.py`` compares them).
-    """
-
-    def __init__(self, model):
-        ix = model.skeleton_index
-        self.rotating, self.levels = ix.rotating, list(ix.levels[1:])
-        self.rotation_source, self.position_source = ix.rotation_source, ix.position_source
-        self.root = int(ix.rotating[0])
-        a = model.slot_axes.double()
-        a = a / a.norm(dim=-1, keepdim=True)
-        x, y, z = a.unbind(-1)
-        zero = torch.zeros_like(x)
-        self.axes = a
-        self.cross = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(-1, 3, 3)
-        self.outer = a[:, :, None] * a[:, None, :]
-        self.coupling_t = model.coupling.T.contiguous()
-        self.slots = model.rotating_slots
-        self._cast: dict = {}
-
-    def _consts(self, like: torch.Tensor):
-        key = (like.dtype, like.device)
-        if key not in self._cast:
-            self._cast[key] = tuple(t.to(like) for t in (self.cross, self.outer, self.coupling_t))
-        return self._cast[key]
-
-    def __call__(self, rest_joints: torch.Tensor, pose: torch.Tensor) -> tuple[kin.Kinematics, torch.Tensor]:
-        """(Kinematics: rotations (B, J, 3, 3), positions (B, J, 3); slot rotations E (B, n, 3, 3))
-        of rest joints (B, J, 3) posed by pose (B, 31)."""
-        cross, outer, coupling_t = self._consts(pose)
-        angles = pose @ coupling_t
-        s, c = torch.sin(angles)[..., None, None], torch.cos(angles)[..., None, None]
-        E = c * torch.eye(3, dtype=pose.dtype, device=pose.device) + s * cross + (1 - c) * outer
-        local = kin.local_rotations(E, self.slots)
-        Rg = torch.empty_like(local)
-        Rg[:, 0] = local[:, 0]
-        o = rest_joints[:, self.rotating]
-        g = torch.empty_like(o)
-        g[:, 0] = o[:, 0] + pose[:, :3]
-        for members, parents in self.levels:
-            Rp = Rg[:, parents]
-            Rg[:, members] = Rp @ local[:, members]
-            g[:, members] = g[:, parents] + (Rp @ (o[:, members] - o[:, parents])[..., None])[..., 0]
-        src = self.position_source
-        joints = g[:, src] + (Rg[:, src] @ (rest_joints - o[:, src])[..., None])[..., 0]
-        joints[:, self.root] = g[:, 0]
-        return kin.Kinematics(Rg[:, self.rotation_source], joints), E
-
-
-_FK: dict = {}
-
-
-def fast_kinematics(model) -> FastKinematics:
-    """The (cached) :class:`FastKinematics` of ``model``."""
-    key = id(model)
-    if key not in _FK or _FK[key][0] is not model:
-        if len(_FK) > 4:
-            _FK.clear()
-        _FK[key] = (model, FastKinematics(model))
-    return _FK[key][1]
+    return BodyTemplate(cat("rest_points"), cat("rest_joints"), templates[0].ids, cat("rest_normals"))
 
 
 def pose_body(model, template: BodyTemplate, pose: torch.Tensor, jacobian: bool = False,
               vertex_slice: int | None = None) -> Posed:
     """Pose the tracking vertices (optionally only the first ``vertex_slice``) for poses (B, 31).
 
-    ``template`` holds one body (broadcast to B) or B bodies. One forward kinematics pass serves the skinning and, with
-    ``jacobian``, the analytic vertex Jacobian of ``BodyModel`` (the same terms as
-    ``model.pose_jacobian_rest``). Normals are the rest normals turned by the blended
+    ``template`` holds one body (broadcast to B) or B bodies. One forward kinematics pass serves
+    the skinning and, with ``jacobian``, the analytic vertex Jacobian
+    (:meth:`BodyModel.pose_vertices`). Normals are the rest normals turned by the blended
     skinning rotation (standard LBS normals), renormalised.
     """
-    B = pose.shape[0]
     ids = template.ids if vertex_slice is None else template.ids[:vertex_slice]
     M = ids.shape[0]
-    joints0 = template.rest_joints.expand(B, -1, -1)
-    k, E = fast_kinematics(model)(joints0, pose)
-    T = kin.skinning_transforms(k, joints0)  # (B, J, 3, 4)
-    W = template.weights[:M].to(pose.dtype)
-    A = (W @ T.reshape(B, T.shape[1], 12)).reshape(B, M, 3, 4)
-    rest_v = template.rest_points[:, :M].expand(B, -1, -1)
-    n0 = template.rest_normals[:, :M].expand(B, -1, -1)
-    v = kin.matvec3(A[..., :3], rest_v) + A[..., 3]
-    n = kin.matvec3(A[..., :3], n0)
-    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    jac = None
-    if jacobian:
-        jac = model._pose_terms(rest_v, joints0, k, E, ids)[0]
-    return Posed(v, n, k.positions, T, jac)
+    out = model.pose_vertices(template.rest_points[:, :M], pose, ids, jacobian=jacobian,
+                              rest_joints=template.rest_joints, rest_normals=template.rest_normals[:, :M])
+    return Posed(out.vertices, out.normals, out.kinematics.positions, out.transforms, out.jacobian)
 
 
 def in_view_mask(vertices: torch.Tensor, obs: Observation, margin_px: float = 0.0,

@@ -58,7 +58,6 @@ from dataclasses import dataclass, field, replace
 import torch
 
 from ..body import Actor
-from ..body import kinematics as kin
 from ..body import poses as named_poses
 from ..body import skeleton as sk
 from ..errors import TorchtrackError
@@ -504,14 +503,13 @@ class BatchTracker:
         smooth = torch.stack(smooth)
         tpl = lo.stack_templates([s.template for s in self.streams], run)
         if cfg.smoothing.enabled or len(row) < len(run):
-            k = self.model.pose_joints(tpl.rest_joints, smooth)
-            joints, T = k.positions, kin.skinning_transforms(k, tpl.rest_joints.expand_as(k.positions))
+            k, T = self.model.pose_transforms(tpl.rest_joints, smooth)
+            joints = k.positions
         else:
             joints, T = posed.joints, posed.transforms
         verts = None
         if cfg.return_vertices:
-            rest = torch.stack([self.streams[b].rest_vertices for b in run])
-            verts = kin.blend_skin(rest, T, self.model.dense_weights.to(T.dtype))
+            verts = self.model.skin(torch.stack([self.streams[b].rest_vertices for b in run]), T)
         results: list[TrackResult | None] = [None] * B
         for i, b in enumerate(run):
             score = float(scores[row[b]]) if b in row else float("nan")
