@@ -2,12 +2,15 @@
 
     python scripts/bench_real_motion.py [--actors M1 M2 M3 F1 F2] [--seconds 4] [--view level]
                                         [--camera-unknown] [--db-size 20000] [--max-trials N]
+                                        [--pictures DIR]
 
 Clips: CMU subject 131 (../shared/data/cmu-mocap) and subject 7 (../shared/data/cmu-cc),
 never in a database (the databases are the default mix of procedural motion, the shipped
 mocap pose set without those subjects, and the sampler). See
 :mod:`torchtrack.evaluate.real_motion`. Prints per-clip and per-joint tables and writes
-bench/real_motion.json (or --out).
+bench/real_motion.json (or --out); a table of the error per failure mode (crouching, side-on,
+arms against the torso, fast spins, joints out of the frame; :mod:`torchtrack.evaluate.failure_modes`);
+with --pictures one picture per clip of its worst frame.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from torchtrack import bench_report  # noqa: E402
-from torchtrack.evaluate.real_motion import RealMotionConfig, run_real_motion, summary_tables  # noqa: E402
+from torchtrack.evaluate.real_motion import RealMotionConfig, failure_table, run_real_motion, summary_tables  # noqa: E402
 
 
 def main() -> None:
@@ -39,6 +42,7 @@ def main() -> None:
     ap.add_argument("--subjects", type=int, nargs="+", default=[131, 7],
                     help="CMU subjects of the clips (default the test subjects 131 and 7; a training subject, "
                          "e.g. 6, makes a validation run and is left out of the databases)")
+    ap.add_argument("--pictures", default=None, help="folder for one picture per clip of its worst frame")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -46,14 +50,16 @@ def main() -> None:
                            camera_known=not args.camera_unknown, db_size=args.db_size, max_trials=args.max_trials,
                            mocap=not args.no_mocap, free_space_weight=args.free_space_weight,
                            limb_candidates=args.limb_candidates, subjects=tuple(args.subjects))
-    res = run_real_motion(cfg)
+    res = run_real_motion(cfg, pictures=args.pictures)
     clips, joints = summary_tables(res)
+    modes = failure_table(res)
     bench_report.print_table(clips, list(clips[0]))
     bench_report.print_table(joints, list(joints[0]))
+    bench_report.print_table(modes, list(modes[0]))
     path = bench_report.write_json("real_motion" if not args.out else "real_motion", {
         "config": {k: str(v) if isinstance(v, Path) else v for k, v in vars(cfg).items()},
         "db_build_s": res.db_build_s, "total_s": res.total_s, "clips": clips, "per_joint": joints,
-        "rows": res.rows}, args.out)
+        "failure_modes": modes, "conditions": res.conditions, "pictures": res.pictures, "rows": res.rows}, args.out)
     print(f"wrote {path} ({res.total_s:.0f} s)")
 
 

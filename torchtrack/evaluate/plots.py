@@ -214,3 +214,57 @@ def render_vertex_errors(path: str | os.PathLike, vertices, faces, errors, mask=
     if title:
         fig.suptitle(title)
     return save_figure(fig, path)
+
+
+def _bones(joints: np.ndarray, indices: Sequence[int]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Bone segments (parent, child) among the kept joint indices, parents walked up to a kept one."""
+    from ..body import skeleton as sk
+
+    kept = set(indices)
+    segs = []
+    for j in indices:
+        p = sk.JOINT_PARENTS[j]
+        while p >= 0 and p not in kept:
+            p = sk.JOINT_PARENTS[p]
+        if p >= 0:
+            segs.append((joints[p], joints[j]))
+    return segs
+
+
+def plot_skeleton_frame(path: str | os.PathLike, depth, camera, skeletons: Mapping[str, object],
+                        title: str | None = None, colors: Sequence[str] = ("tab:green", "tab:red", "tab:blue")
+                        ) -> Path:
+    """One frame: the depth image (H, W) metres with every skeleton (J, 3) world joints projected,
+    and a top view (x-y) and a side view (depth along the line of sight against height) of
+    the same skeletons in the camera's frame, so an error in depth shows. The evaluation joints
+    and the bones between them are drawn; ``skeletons`` e.g. {"truth": ..., "ours": ...}."""
+    import torch
+
+    from ..body import skeleton as sk
+
+    idx = [0, *sk.EVAL_JOINT_INDICES]
+    fig = _figure(12.0, 4.2)
+    ax_img, ax_top, ax_side = fig.subplots(1, 3, gridspec_kw={"width_ratios": [1.4, 1, 1]})
+    d = _array(depth)
+    ax_img.imshow(np.where(d > 0, d, np.nan), cmap="gray_r")
+    for (label, joints), color in zip(skeletons.items(), _cycle(colors, len(skeletons))):
+        jw = torch.as_tensor(_array(joints))
+        cam = _array(camera.world_to_camera(jw.double()))
+        px = _array(camera.project(jw.double()[None]).pixels[0])
+        for ax, pts in ((ax_img, px), (ax_top, cam[:, [0, 2]]), (ax_side, cam[:, [2, 1]])):
+            for a, b in _bones(pts, idx):
+                ax.plot([a[0], b[0]], [a[1], b[1]], color=color, linewidth=1.5)
+            ax.scatter(pts[idx, 0], pts[idx, 1], s=8, color=color, label=label if ax is ax_img else None)
+    ax_img.set_xlim(-0.5, camera.width - 0.5)
+    ax_img.set_ylim(camera.height - 0.5, -0.5)
+    ax_img.legend(loc="lower right", fontsize=8)
+    ax_img.set_title("depth, joints projected")
+    ax_top.set_title("top view (camera x, depth z) [m]")
+    ax_top.set_aspect("equal", adjustable="datalim")
+    ax_top.invert_yaxis()
+    ax_side.set_title("side view (depth z, camera y down) [m]")
+    ax_side.set_aspect("equal", adjustable="datalim")
+    ax_side.invert_yaxis()
+    if title:
+        fig.suptitle(title)
+    return save_figure(fig, path)

@@ -41,7 +41,7 @@ from .surface_error import surface_error_frame
 log = logging.getLogger(__name__)
 
 __all__ = ["TEST_SUBJECTS", "RealMotionConfig", "RealClip", "real_motion_clips", "run_real_motion",
-           "summary_tables"]
+           "summary_tables", "failure_table"]
 
 #: CMU subjects held out of every database: their motion is only ever a test clip.
 TEST_SUBJECTS = (131, 7)
@@ -172,8 +172,10 @@ def _databases(model: BodyModel, cfg: RealMotionConfig):
     return dbs, time.perf_counter() - t0
 
 
-def _track(kind: str, model, clip: RealClip, db, camera: PinholeCamera, cfg: RealMotionConfig) -> dict:
-    """One tracker over one clip: joint/surface errors (metres), lost frames, fps."""
+def _track(kind: str, model, clip: RealClip, db, camera: PinholeCamera, cfg: RealMotionConfig
+           ) -> tuple[dict, torch.Tensor]:
+    """One tracker over one clip: (row of joint/surface errors (mm), lost frames, fps; the tracked
+    joints (T, 51, 3) in the true world)."""
     from ..track.tracker import TrackerConfig, create_tracker
 
     actor = Actor.benchmark(model, clip.actor)
@@ -204,22 +206,42 @@ def _track(kind: str, model, clip: RealClip, db, camera: PinholeCamera, cfg: Rea
     return {"joint_mm": 1e3 * float(err.mean), "joint_plain_mm": 1e3 * float(err.mean_plain),
             "surface_p97_mm": 1e3 * float(np.mean(surface)), "lost_frames": lost, "frames": T, "fps": T / step,
             "per_joint_mm": dict(zip(err.joint_names, (1e3 * err.per_joint).tolist())),
-            "per_frame_joint_mm": (1e3 * err.per_frame).tolist()}
+            "per_frame_joint_mm": (1e3 * err.per_frame).tolist()}, joints
 
 
 @dataclass
 class RealMotionResult:
-    """Rows (one per clip and tracker), the database build time and the total run time (s)."""
+    """Rows (one per clip and tracker), the per-frame conditions of every clip ("trial/actor" ->
+    {condition: [bool] * T}, see :mod:`.failure_modes`), the pictures written, the database
+    build time and the total run time (s)."""
 
     config: RealMotionConfig
     rows: list[dict] = field(default_factory=list)
+    conditions: dict[str, dict[str, list[bool]]] = field(default_factory=dict)
+    pictures: list[str] = field(default_factory=list)
     db_build_s: float = 0.0
     total_s: float = 0.0
 
 
+def _worst_frame_picture(folder: Path, clip: RealClip, camera: PinholeCamera, tracked: dict[str, torch.Tensor],
+                         rows: list[dict]) -> Path:
+    """A picture of the frame where the first tracker's joint error is largest: the depth with the
+    true and every tracker's skeleton, top and side views (:func:`.plots.plot_skeleton_frame`)."""
+    from .plots import plot_skeleton_frame
+
+    errors = np.asarray(rows[0]["per_frame_joint_mm"])
+    t = int(np.argmax(errors))
+    skeletons = {"truth": clip.joints[t], **{k: j[t] for k, j in tracked.items()}}
+    label = ", ".join(f"{r['tracker']} {r['per_frame_joint_mm'][t]:.0f} mm" for r in rows)
+    return plot_skeleton_frame(folder / f"{clip.trial}_{clip.actor}_f{t:03d}.png", clip.depth[t], camera, skeletons,
+                               title=f"{clip.trial} on {clip.actor}, frame {t} (worst of {rows[0]['tracker']}): {label}")
+
+
 def run_real_motion(cfg: RealMotionConfig = RealMotionConfig(), model: BodyModel | None = None,
-                    progress: bool = True) -> RealMotionResult:
-    """Track every held-out clip with every tracker (see the module docstring)."""
+                    progress: bool = True, pictures: str | Path | None = None) -> RealMotionResult:
+    """Track every held-out clip with every tracker (see the module docstring); with ``pictures``
+    a folder gets one picture per clip of its worst frame."""
+    from .failure_modes import frame_conditions
     from tqdm.auto import tqdm
 
     from .benchmark import BenchmarkConfig
@@ -231,14 +253,20 @@ def run_real_motion(cfg: RealMotionConfig = RealMotionConfig(), model: BodyModel
     out = RealMotionResult(cfg, db_build_s=build_s)
     clips = list(real_motion_clips(model, cfg, camera))
     for clip in tqdm(clips, desc="real motion", unit="clip", disable=not progress):
+        tracked, mine = {}, []
         for kind in cfg.trackers:
             db = dbs["mean"] if kind == "baseline" else dbs[clip.actor]
+            errors, tracked[kind] = _track(kind, model, clip, db, camera, cfg)
             row = {"trial": clip.trial, "subject": clip.subject, "actor": clip.actor, "tracker": kind,
-                   "treadmill": clip.treadmill, "min_body_pixels": int(clip.body.flatten(1).sum(1).min()),
-                   **_track(kind, model, clip, db, camera, cfg)}
+                   "treadmill": clip.treadmill, "min_body_pixels": int(clip.body.flatten(1).sum(1).min()), **errors}
             out.rows.append(row)
+            mine.append(row)
             log.info("%s %s %s: joints %.1f mm, surface p97 %.1f mm, lost %d", kind, clip.trial, clip.actor,
                      row["joint_mm"], row["surface_p97_mm"], row["lost_frames"])
+        conds = frame_conditions(clip.joints, camera, cfg.fps)
+        out.conditions[f"{clip.trial}/{clip.actor}"] = {k: v.tolist() for k, v in conds.items()}
+        if pictures is not None:
+            out.pictures.append(str(_worst_frame_picture(Path(pictures), clip, camera, tracked, mine)))
     out.total_s = time.perf_counter() - t_all
     return out
 
@@ -264,3 +292,21 @@ def summary_tables(result: RealMotionResult) -> tuple[list[dict], list[dict]]:
                                                               if r["tracker"] == k])), 1) for k in trackers}}
               for j in names]
     return clips, joints
+
+
+def failure_table(result: RealMotionResult) -> list[dict]:
+    """Per condition of :mod:`.failure_modes` (and "all"): frames, share, and per tracker the mean
+    per-frame joint error (mm, offset-normalised) on those frames and on the others, over every clip."""
+    from .failure_modes import error_breakdown
+
+    trackers = result.config.trackers
+    keys = [k for k in result.conditions]
+    if not keys:
+        return []
+    conds = {c: torch.tensor([f for k in keys for f in result.conditions[k][c]])
+             for c in result.conditions[keys[0]]}
+    per_frame = {}
+    for kind in trackers:
+        by_clip = {f"{r['trial']}/{r['actor']}": r["per_frame_joint_mm"] for r in result.rows if r["tracker"] == kind}
+        per_frame[kind] = 1e-3 * torch.tensor([e for k in keys for e in by_clip[k]], dtype=torch.float64)
+    return error_breakdown(per_frame, conds)
