@@ -187,7 +187,7 @@ class PinholeCamera:
 
         A pixel with depth 0 (no return) maps to the origin.
         """
-        self._check_image(depth)
+        self.check_image(depth)
         rays = self.pixel_rays(device=depth.device, dtype=depth.dtype)
         return depth[..., None] * rays
 
@@ -195,7 +195,8 @@ class PinholeCamera:
         """depth (B, H, W) or (H, W) -> world-frame points (..., H, W, 3)."""
         return self.camera_to_world(self.backproject(depth))
 
-    def _check_image(self, depth: torch.Tensor) -> None:
+    def check_image(self, depth: torch.Tensor) -> None:
+        """Raise a clear error unless depth (..., H, W) matches the camera's image size."""
         if tuple(depth.shape[-2:]) != self.shape:
             raise TorchtrackError(f"depth image is {tuple(depth.shape[-2:])} (H, W) but the camera "
                                   f"is {self.height}x{self.width}")

@@ -180,7 +180,7 @@ def segment_foreground(depth: torch.Tensor, camera: PinholeCamera, *, min_depth:
     """
     if depth.ndim != 2:
         raise TorchtrackError(f"segment_foreground takes one frame (H, W), got {tuple(depth.shape)}")
-    camera._check_image(depth)
+    camera.check_image(depth)
     z = depth.detach().cpu().float().numpy()
     H, W = z.shape
     with np.errstate(invalid="ignore"):

@@ -441,11 +441,11 @@ class PoseDatabase:
             t0 = time.perf_counter()
             db.descriptors, db.desc_vertex_ids = torch.cat(out_d), dids.cpu()
             db.desc_mean, db.desc_basis = dd.fit_projection(dd.dequantise(db.descriptors), DESCRIPTOR_PCA_DIMS)
-            db.desc_index = FeatureIndex.build(db._project(dd.dequantise(db.descriptors)), index)
+            db.desc_index = FeatureIndex.build(db.project_descriptors(dd.dequantise(db.descriptors)), index)
             db.config.update(descriptors_s=round(desc_s, 3), descriptor_index_s=round(time.perf_counter() - t0, 3))
         return db
 
-    def _project(self, descriptors: torch.Tensor) -> torch.Tensor:
+    def project_descriptors(self, descriptors: torch.Tensor) -> torch.Tensor:
         """PCA projections (Q, d) of descriptors (Q, C) metres."""
         return ((descriptors.float() - self.desc_mean) @ self.desc_basis).contiguous()
 
@@ -516,7 +516,7 @@ class PoseDatabase:
             if "desc_index_bytes" in a:
                 db.desc_index = index_from_bytes(path, a["desc_index_bytes"], db.index_kind, db.size)
             else:
-                db.desc_index = FeatureIndex.build(db._project(dd.dequantise(db.descriptors)), db.index_kind)
+                db.desc_index = FeatureIndex.build(db.project_descriptors(dd.dequantise(db.descriptors)), db.index_kind)
         return db
 
     # ------------------------------------------------------------------ queries
@@ -588,7 +588,7 @@ class PoseDatabase:
             cloud_desc = dd.cloud_descriptors([c.cpu() for c in clouds], origin, yaw_t)
         c = min(candidates, self.size)
         eff = self.index.search(fs.features, c).indices.reshape(Q, V * c)
-        by_shape = self.desc_index.search(self._project(cloud_desc), c).indices
+        by_shape = self.desc_index.search(self.project_descriptors(cloud_desc), c).indices
         # distinct candidates: sort the ids, drop repeats (their scores would tie) by an inf score
         idx = torch.cat([eff, by_shape], 1).sort(dim=1).values                             # (Q, M)
         dup = torch.cat([torch.zeros_like(idx[:, :1], dtype=torch.bool), idx[:, 1:] == idx[:, :-1]], 1)
