@@ -21,7 +21,7 @@ class UsageError(TorchtrackError):
     """Options that cannot work together or with the inputs given (exit code 2)."""
 
 
-SUBCOMMANDS = ("synth", "calibrate", "build-db", "track", "benchmark", "demo")
+SUBCOMMANDS = ("synth", "calibrate", "build-db", "track", "track-many", "export", "benchmark", "convert", "demo")
 
 
 def build_parser() -> argparse.ArgumentParser:

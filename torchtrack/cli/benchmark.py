@@ -9,9 +9,16 @@ EXAMPLE = """examples:
   torchtrack benchmark --trackers oracle,trivial --actors M1,F1 --difficulties D1,D3 --seconds 20 \\
       --out out/bench --cache .cache/benchmark
 
+  torchtrack benchmark --trackers ours,baak --executor ray --ray-address auto --out out/bench \
+      --cache /shared/bench-cache
+
 Trackers come from a registry (name -> "module:builder"); the reference trackers
 "oracle" (ground truth: the noise floor) and "trivial" (a fixed pose at the cloud's
-centroid: the ceiling) are always there. Clips are rendered once and cached."""
+centroid: the ceiling) are always there. Clips are rendered once and cached.
+Each clip (actor x difficulty) is one task: --executor ray runs them in parallel (one
+torch thread each), the report is the same as with the local executor; a clip that
+fails is reported and the report is written from the others; --resume keeps the clips
+an earlier run with the same settings finished (OUT/tasks/)."""
 
 
 def _names(text: str) -> tuple[str, ...]:
@@ -19,6 +26,8 @@ def _names(text: str) -> tuple[str, ...]:
 
 
 def add_parser(sub) -> None:
+    from ..scale.executor import add_executor_options
+
     p = sub.add_parser("benchmark", help="run the synthetic tracking benchmark (Table I, Figs. 6-7)",
                        description="Render (or load cached) synthetic Kinect v1 clips of actors M1-M3, F1-F2 "
                                    "performing motions of difficulty D1-D4, run each tracker on take 2 and "
@@ -49,8 +58,14 @@ def add_parser(sub) -> None:
     p.add_argument("--out", default="out/benchmark", help="report folder (default: out/benchmark)")
     p.add_argument("--cache", default=".cache/benchmark", help="clip cache folder (default: .cache/benchmark)")
     p.add_argument("--no-cache", action="store_true", help="render every clip afresh, write no cache")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads per clip task (default 1; parallelism comes from --executor ray)")
     p.add_argument("--device", default="cpu", help="device passed to tracker builders (cpu or cuda)")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the clip results of an earlier run into --out with the same settings and trackers "
+                        "(default: evaluate every clip again, e.g. after a tracker's code changed)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_executor_options(p)
     p.set_defaults(func=run)
 
 
@@ -59,22 +74,46 @@ def run(args) -> int:
 
     import torch
 
-    from ..evaluate.benchmark import BenchmarkConfig, run_benchmark, tracker_factories
+    from ..errors import TorchtrackError
+    from ..evaluate.benchmark import BenchmarkConfig
+    from ..scale.benchmark_tasks import run_benchmark_tasks
+    from ..scale.executor import OptionsError, executor_from_args
+    from . import UsageError
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
     if getattr(args, "real_motion", False):
+        if args.executor != "local" or args.resume:
+            raise UsageError("--real-motion runs in this process: no --executor ray or --resume")
+        if args.threads:
+            torch.set_num_threads(args.threads)
         return _real_motion(args)
     cfg = BenchmarkConfig.quick() if args.quick else BenchmarkConfig()
     extra = {k: v for k, v in (("preset", args.preset), ("surface_every", args.surface_every),
                                ("seed", args.seed), ("view", getattr(args, "view", None))) if v is not None}
     if getattr(args, "camera_unknown", False):
         extra["camera_known"] = False
+    extra.update({k: tuple(v) if k != "seconds" else float(v) for k, v in
+                  (("actors", args.actors), ("difficulties", args.difficulties), ("seconds", args.seconds))
+                  if v is not None})
     cfg = dataclasses.replace(cfg, **extra)
-    factories = tracker_factories(args.trackers, quick=args.quick, device=args.device)
-    bench = run_benchmark(factories, actors=args.actors, difficulties=args.difficulties, seconds=args.seconds,
-                          cache_dir=None if args.no_cache else args.cache, out=args.out, config=cfg)
-    print((bench.out / "report.md").read_text())
+    try:
+        executor = executor_from_args(args, progress=not args.no_progress)
+    except OptionsError as exc:
+        raise UsageError(str(exc)) from None
+    try:
+        bench, report = run_benchmark_tasks(executor, args.trackers, cfg, args.out,
+                                            None if args.no_cache else args.cache, quick=args.quick,
+                                            device=args.device, resume=args.resume, threads=args.threads or 1,
+                                            progress=not args.no_progress)
+    finally:
+        executor.close()
+    if bench.out is not None:
+        print((bench.out / "report.md").read_text())
+    for line in report.failure_lines():
+        print(line)
+    print(report.summary())
+    if report.failed:
+        raise TorchtrackError(f"{len(report.failed)} of {len(report.outcomes)} clips failed (listed above); "
+                              + (f"the report in {bench.out} has the others" if bench.out else "no report written"))
     return 0
 
 

@@ -63,13 +63,14 @@ def _digest(settings: dict) -> str:
 
 
 def benchmark_tasks(trackers: Sequence[str], cfg, out: str | Path, cache_dir: str | Path | None = None,
-                    quick: bool = False, device: str = "cpu", resume: bool = False) -> list[Task]:
+                    quick: bool = False, device: str = "cpu", resume: bool = False, threads: int = 1) -> list[Task]:
     """One :class:`Task` per clip of ``cfg`` (actors x difficulties, in report order), writing into
-    ``out/tasks/``. Without ``resume`` the clips' earlier records are removed (all run again)."""
+    ``out/tasks/``, each on ``threads`` torch threads. Without ``resume`` the clips' earlier
+    records are removed (all run again)."""
     settings = _settings(cfg, trackers, quick, device)
     digest = _digest(settings)[:12]
     tasks_dir = Path(out) / "tasks"
-    config = tasks_dir / f"config-{digest}.json"
+    config = tasks_dir / f"config-{digest}.json"  # the digest names the settings: the file never changes
     atomic_write_text(config, json.dumps(settings, indent=1, sort_keys=True) + "\n")
     tasks = []
     pairs = [(a, d) for a in cfg.actors for d in cfg.difficulties]
@@ -82,7 +83,7 @@ def benchmark_tasks(trackers: Sequence[str], cfg, out: str | Path, cache_dir: st
                   "cache_dir": None if cache_dir is None else str(Path(cache_dir).resolve()),
                   "result": str((tasks_dir / f"{key}.npz").resolve()), "image": i < cfg.image_clips}
         tasks.append(Task(key, TASK_FUNCTION, params, str(record),
-                          f"benchmark clip {a} {d} (trackers {', '.join(trackers)})", inputs=(str(config),)))
+                          f"benchmark clip {a} {d} (trackers {', '.join(trackers)})", threads=threads))
     return tasks
 
 
@@ -213,7 +214,8 @@ def gather(cfg, trackers: Sequence[str], tasks: Sequence[Task], report: RunRepor
 
 
 def run_benchmark_tasks(executor, trackers: Sequence[str], cfg, out: str | Path, cache_dir: str | Path | None = None,
-                        quick: bool = False, device: str = "cpu", resume: bool = False, progress: bool = True):
+                        quick: bool = False, device: str = "cpu", resume: bool = False, threads: int = 1,
+                        progress: bool = True):
     """Run the benchmark of ``cfg`` on ``executor``, write the report into ``out`` (also
     ``out/tasks/run.json``: the tasks and how they ended) and return (BenchmarkResult, RunReport)."""
     from ..evaluate.benchmark import load_tracker_builder
@@ -224,7 +226,7 @@ def run_benchmark_tasks(executor, trackers: Sequence[str], cfg, out: str | Path,
         raise TorchtrackError("no trackers to benchmark")
     for name in trackers:  # unknown or unimportable trackers fail here, before any task starts
         load_tracker_builder(name)
-    tasks = benchmark_tasks(trackers, cfg, out, cache_dir, quick, device, resume)
+    tasks = benchmark_tasks(trackers, cfg, out, cache_dir, quick, device, resume, threads)
     report = run_tasks(executor, tasks, progress=progress, desc="benchmark clips")
     bench = gather(cfg, trackers, tasks, report)
     write_run_report(Path(out) / "tasks" / "run.json", report)
