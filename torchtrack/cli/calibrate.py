@@ -32,8 +32,9 @@ def add_parser(subparsers) -> None:
                     "calibration pose, seen from the front and from the back.",
         epilog=EXAMPLE, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("inputs", nargs="+", metavar="FRAME",
-                   help="FRONT [BACK ...]: sequence folders, .npy/.npz stacks, 16-bit depth PNGs, raw frames or "
-                        "raw-frame folders")
+                   help="FRONT [BACK ...]: sequence folders, .npy/.npz stacks, 16-bit depth PNGs, raw frames, "
+                        "raw-frame folders, RealSense .db3/.bag or Azure Kinect .mkv recordings, or a live camera "
+                        "(realsense:, k4a:)")
     p.add_argument("--out", required=True, type=Path, help="output folder")
     p.add_argument("--name", default="actor", help="actor name (file names too); default: actor")
     p.add_argument("--views", nargs="+", default=None,
@@ -101,6 +102,11 @@ def _read_frame(path: Path, camera, index: int, depth_scale: float):
     from ..errors import DataFileError
     from ..sensor.depth_io import open_sequence, read_camera_json, read_depth_png, read_raw_depth
 
+    from ..sensor.sources import is_source
+
+    if is_source(str(path)):  # a RealSense / Azure Kinect recording or a live camera
+        seq = open_sequence(str(path), camera, max_frames=index + 1)
+        return _frame_of(seq, index, path), seq.camera if camera is None else camera
     if not path.exists():
         raise DataFileError(path, "input not found")
     if path.is_dir() and (path / "camera.json").exists():

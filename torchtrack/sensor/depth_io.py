@@ -472,7 +472,14 @@ def open_sequence(path: str | Path, camera: PinholeCamera | None = None, **kwarg
     (one frame) or a folder of raw frames.
 
     Stacks, PNGs and raw frames carry no intrinsics: pass ``camera`` (or put a camera.json beside them).
+    RealSense (.db3/.bag) and Azure Kinect (.mkv) recordings and live cameras (``realsense:``,
+    ``k4a:``; ``max_frames=``) are read by :mod:`torchtrack.sensor.sources`.
     """
+    from .sources import open_source
+
+    source = open_source(path, camera, kwargs.pop("max_frames", None))
+    if source is not None:
+        return source
     path = Path(path)
     if not path.exists():
         raise DataFileError(path, "not found (expected a sequence folder, an .npy/.npz stack, a 16-bit depth PNG "
