@@ -64,8 +64,10 @@ def add_parser(sub) -> None:
         epilog="example: torchtrack track recordings/walk --actor me.actor.npz --db me.posedb.npz "
                "--out out/walk --mesh-every 30",
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("sequence", help="sequence folder (camera.json + depth/*.png), or an .npy/.npz stack with "
-                                    "a camera.json beside it")
+    p.add_argument("sequence", help="sequence folder (camera.json + depth/*.png), an .npy/.npz stack with a "
+                                    "camera.json beside it, a RealSense .db3/.bag or Azure Kinect .mkv recording, "
+                                    "or a live camera: realsense:[SERIAL] or k4a:[INDEX] (--stop N frames, "
+                                    "default 300)")
     p.add_argument("--actor", help="actor file (.actor.npz) from `torchtrack calibrate`, a benchmark actor name "
                                    "(M1..F2) or 'mean' (not needed for --tracker baseline)")
     p.add_argument("--camera", help="camera.json with the intrinsics of a raw-frame folder, .npy/.npz stack or PNG "
@@ -89,6 +91,9 @@ def add_parser(sub) -> None:
                                                                        "atomically (default 50)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last complete chunk "
                                                           "(same options); the results equal an uninterrupted run's")
+    from ..viz.cli_args import add_rerun_arguments
+
+    add_rerun_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -98,7 +103,7 @@ def _load_inputs(args):
     from ..track.database import PoseDatabase
 
     camera = read_camera_json(args.camera) if getattr(args, "camera", None) else None
-    seq = open_sequence(args.sequence, camera)
+    seq = open_sequence(args.sequence, camera, max_frames=args.stop)  # max_frames: a live camera's length
     if len(seq) == 0:
         raise TorchtrackError(f"{args.sequence}: the sequence has no frames")
     if not seq.camera.has_extrinsics:
@@ -123,6 +128,10 @@ def _check_usage(args) -> None:
                              ("--threads", args.threads, 1)):
         if value < low:
             raise UsageError(f"{flag} must be >= {low}, got {value}")
+    from ..sensor.sources import is_live
+
+    if args.resume and is_live(args.sequence):
+        raise UsageError("--resume needs a recording; a live camera cannot be resumed")
     if args.stop is not None and args.stop <= args.start:
         raise UsageError(f"--stop {args.stop} must be after --start {args.start}")
 
@@ -208,15 +217,20 @@ def run(args) -> int:
     tracker = create_tracker(args.tracker, model, actor, db, seq.camera, TrackerConfig(threads=args.threads))
     store = RunStore(out, args.chunk)
     prog = _begin(store, _settings(args, seq, tracker.actor, db, args.start, stop), tracker, args.resume)
+    from ..viz.cli_args import open_rerun
+
+    viz = open_rerun(args, seq, model, _bones())
     status, stopped = "complete", None
     try:
-        _track_frames(seq, index, tracker, store, prog, args, model)
+        _track_frames(seq, index, tracker, store, prog, args, model, viz)
     except KeyboardInterrupt:
         status = "interrupted"
     except FrameError as exc:  # only raised with --strict
         status, stopped = "stopped", exc
     finally:
         _flush(store, prog, tracker, complete=False)
+        if viz is not None:
+            viz.close()
     summary = _write_outputs(out, store, prog, model, tracker, seq, index, args, status)
     return _report(summary, out, stopped)
 
@@ -239,7 +253,7 @@ def _begin(store, settings: dict, tracker, resume: bool) -> _Progress:
     return prog
 
 
-def _track_frames(seq, index: list[int], tracker, store, prog: _Progress, args, model) -> None:
+def _track_frames(seq, index: list[int], tracker, store, prog: _Progress, args, model, viz=None) -> None:
     from tqdm.auto import tqdm
 
     from ..io_utils import write_ply
@@ -258,6 +272,8 @@ def _track_frames(seq, index: list[int], tracker, store, prog: _Progress, args, 
                     prog.stage_ms[k] = prog.stage_ms.get(k, 0.0) + v
                 if args.mesh_every and n % args.mesh_every == 0 and r.vertices is not None:
                     write_ply(out / "meshes" / f"frame_{index[n]:06d}.ply", r.vertices, model.faces)
+            if viz is not None:
+                viz.log_row(seq, row, r)
             prog.wall_s += time.perf_counter() - t0
             if len(prog.rows) == store.chunk or n + 1 == len(index):
                 _flush(store, prog, tracker, complete=True)
