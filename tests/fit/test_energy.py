@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from torchtrack.body import BodyModel
-from torchtrack.fit.correspondences import CloudIndex, find_pairs, vertex_face_table, visible_surface
+from torchtrack.fit.correspondences import CloudIndex, Pairs, find_pairs, vertex_face_table, visible_surface
 from torchtrack.fit.energy import (TAU, d_tau, frame_energy, jacobian_rows, normal_equations, pair_normals,
                                    pair_points, residuals, robust_cost, robust_weights, row_layout)
 from torchtrack.fit.solver import BodyState, SolverSettings, linearise, posed, total_energy
@@ -60,13 +60,27 @@ def test_gradient_matches_autograd(setup):
         assert torch.allclose(ne.g, g_auto, rtol=1e-9, atol=1e-14), (ne.g - g_auto).abs().max()
 
 
-@pytest.mark.slow
-@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # torch's vectorised forward-mode jacobian
+def _pair_subset(p: Pairs, per_kind: int = 6) -> Pairs:
+    """``per_kind`` pairs of each of the four kinds (mesh -> cloud / cloud -> mesh, point / plane):
+    every code path of the rows, few enough rows for a reverse-mode autograd Jacobian."""
+    sel = []
+    for mesh_side in (True, False):
+        for point in (True, False):
+            ok = ((p.cloud_ids < 0) == mesh_side) & (p.point == point)
+            assert bool(ok.any()), "the test needs every kind of pair"
+            sel.append(ok.nonzero()[:per_kind, 0])
+    sel = torch.cat(sel)
+    return Pairs(p.vertex_ids, p.corners[sel], p.bary[sel], p.targets[sel], p.weights[sel], p.cloud_ids[sel],
+                 p.point[sel])
+
+
 def test_gauss_newton_matrix_matches_autograd(setup):
-    """Rows are the autograd Jacobian of the residual values, H = J^T W J (minutes: full jacobian)."""
+    """Rows are the autograd Jacobian of the residual values, H = J^T W J (both frames, all four
+    kinds of pair; a subset of pairs keeps the reverse-mode Jacobian to about a second per frame)."""
     m, state, out, pairs = setup
     S = state.shape.shape[1]
-    for k, p in enumerate(pairs):
+    for k, full in enumerate(pairs):
+        p = _pair_subset(full)
         lay = row_layout(p)
         x = torch.cat([state.shape[0], state.poses[k]])
         w = p.weights[lay.pair] * 1.7
@@ -76,11 +90,12 @@ def test_gauss_newton_matrix_matches_autograd(setup):
         rows = jacobian_rows(Jv, res0, p, lay)
         ne = normal_equations(rows, res0, w)
         J_auto = torch.autograd.functional.jacobian(
-            lambda y: residuals(pair_points(m(y[None, :S], y[None, S:]).vertices[0], p),
-                                pair_normals(out.normals[k], p), p, lay).values, x,
-            vectorize=True, strategy="forward-mode")
+            lambda y: residuals(pair_points(m(y[None, :S], y[None, S:], normals=False).vertices[0], p),
+                                pair_normals(out.normals[k], p), p, lay).values, x)
+        assert J_auto.shape == (int(3 * p.point.sum() + (~p.point).sum()), S + 31)
         assert torch.allclose(rows, J_auto, rtol=1e-8, atol=1e-12)
         assert torch.allclose(ne.H, (J_auto * w[:, None]).T @ J_auto, rtol=1e-8, atol=1e-14)
+        assert torch.allclose(ne.g, (J_auto * w[:, None]).T @ res0.values, rtol=1e-8, atol=1e-14)
 
 
 def test_residual_norms_are_d_tau(setup):

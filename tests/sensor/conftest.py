@@ -23,14 +23,10 @@ def mannequin():
 
 
 @pytest.fixture(scope="session")
-def sensor_body_model():
-    """The body model, or a skip when models/body_model.npz is not built."""
-    try:
-        from torchtrack.body import BodyModel
-
-        return BodyModel.load()
-    except Exception as exc:  # noqa: BLE001 - any failure means "not available here"
-        pytest.skip(f"body model not available: {exc}")
+def sensor_body_model(body_model):
+    """The shared body model: models/body_model.npz is part of the repository, so a load error is a
+    failure, never a skip."""
+    return body_model
 
 
 def random_poses(batch: int, seed: int = 0, scale: float = 0.6) -> torch.Tensor:

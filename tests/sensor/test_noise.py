@@ -74,18 +74,49 @@ def step_image(z_left: float, z_right: float, column: int = 320) -> torch.Tensor
     return d
 
 
-def test_lateral_jitter_probability():
-    """A vertical depth step: the first pixel past the edge takes the other side's depth
-    with probability P(round(N(0, 0.8^2)) <= -1) = Phi(-0.5 / 0.8)."""
+def stripes(period: int = 32, batch: int = 5) -> torch.Tensor:
+    """Vertical stripes (batch, H, W): columns [k period, k period + period / 2) at 1.5 m, the others at 2.5 m."""
+    d = torch.full((batch, H, W), 2.5)
+    d[..., (torch.arange(W) % period) < period // 2] = 1.5
+    return d
+
+
+@pytest.mark.parametrize("sigma_px", [0.8, 0.68, 0.92])
+def test_lateral_jitter_probability(sigma_px):
+    """At a vertical depth step, the first pixel past the edge samples the other side with probability
+    P(round(N(0, sigma^2)) <= -1) = Phi(-0.5 / sigma), measured over many edges.
+
+    The sample: 38 edges (19 rising, 19 falling) x 150 rows x 5 frames = 28,500 Bernoulli draws
+    (pixels jitter independently), so the standard error of the rate is sqrt(p (1 - p) / n) = 0.0026
+    at p = 0.27; the tolerance is 4 standard errors (a false failure about once in 16,000 runs).
+    A sigma 15 % off (0.68 or 0.92 px instead of 0.8) moves the rate by 0.035 or 0.027 (10-13
+    standard errors): the model's sigma is checked by asserting that only the configured value
+    fits (a noise model with 0.68 px would fail the 0.8 case and vice versa).
+    A pixel "samples the other side" when its depth is nearer the other side's (the side two or
+    more pixels away has a small axial noise from its viewing angle, so equality would undercount)."""
+    other_sigma = {} if sigma_px == 0.8 else {"lateral_sigma_px": sigma_px}  # 0.8: the model's default
     model = replace(KinectV1Noise(quantise=False, round_to_mm=False).without_dropout(),
-                    axial_a=0.0, axial_b=0.0)
-    d = step_image(1.5, 2.5)
-    out = model.apply(d, CAM, seed=1)[0, 5:-5]
-    p_expected = 0.5 * (1 + math.erf(-0.5 / 0.8 / math.sqrt(2)))
-    p_measured = (out[:, 320] == 1.5).float().mean().item()
-    assert abs(p_measured - p_expected) < 0.03
-    p2 = 0.5 * (1 + math.erf(-1.5 / 0.8 / math.sqrt(2)))        # two columns away
-    assert abs((out[:, 321] == 1.5).float().mean().item() - p2) < 0.02
+                    axial_a=0.0, axial_b=0.0, **other_sigma)
+    out = model.apply(stripes(), CAM, seed=1)[:, 5:-5]
+    rise = torch.arange(16, W - 16, 32)   # first 2.5 m pixel after a 1.5 m stripe
+    fall = torch.arange(32, W - 16, 32)   # first 1.5 m pixel after a 2.5 m stripe
+    other = torch.cat([(out[..., rise] < 2.0).flatten(), (out[..., fall] > 2.0).flatten()]).double()
+    n = other.numel()
+    assert n == 38 * 150 * 5
+    p = 0.5 * (1 + math.erf(-0.5 / sigma_px / math.sqrt(2)))
+    se = math.sqrt(p * (1 - p) / n)
+    assert abs(float(other.mean()) - p) < 4 * se
+    for wrong in (0.85 * sigma_px, 1.15 * sigma_px):  # a 15 % error in sigma is far outside the tolerance
+        q = 0.5 * (1 + math.erf(-0.5 / wrong / math.sqrt(2)))
+        assert abs(float(other.mean()) - q) > 4 * se
+    two = torch.arange(17, W - 16, 32)    # two columns past the rising edge: Phi(-1.5 / sigma)
+    p2 = 0.5 * (1 + math.erf(-1.5 / sigma_px / math.sqrt(2)))
+    r2 = float((out[..., two] < 2.0).double().mean())
+    assert abs(r2 - p2) < 4 * math.sqrt(p2 * (1 - p2) / (19 * 150 * 5))
+
+
+def test_default_lateral_sigma_is_nguyen():
+    assert KinectV1Noise().lateral_sigma_px == 0.8  # Nguyen et al. 2012: 0.8 px at the native focal
 
 
 def test_projector_shadow_width():
