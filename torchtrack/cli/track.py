@@ -8,12 +8,21 @@ Writes into ``--out``:
   (given, or estimated from the depth when camera.json has none), confidence (T,),
   lost (T,), score (T,) metres, timestamps (T,) seconds, frames (T,), source (T,) strings,
   lost_reason (T,) ("" when tracked, else a key of ``track_store.LOST_REASONS``) and
-  lost_problem (T,) (the problem in words, naming the file);
+  lost_problem (T,) (the problem in words, naming the file), joint_confidence (T, 51) (per joint:
+  the calibrated probability that it is within 50 mm, :mod:`torchtrack.export.joint_confidence`)
+  and with ``--joints SET`` the set's joints_SET, joints_SET_camera (T, K, 3),
+  joint_confidence_SET (T, K), joint_names_SET and joint_kinds_SET (K,)
+  (:mod:`torchtrack.export.joint_sets`);
 * ``joints.csv`` (frame, time, confidence, lost, then x/y/z of the 51 joints in metres,
-  world, then the same in the camera frame with a ``cam_`` prefix)
+  world, then the same in the camera frame with a ``cam_`` prefix, then ``conf_<joint>``),
+  ``joints_SET.csv`` per ``--joints`` set
   and ``poses.csv`` (frame, time, the 31 DoF by name);
 * ``motion.bvh``: the tracked poses on the tracked body (synth BVH writer);
-* ``meshes/frame_NNNNNN.ply`` every ``--mesh-every`` frames (0 = none);
+* ``meshes/frame_NNNNNN.ply`` every ``--mesh-every`` frames (0 = none; with ``--smooth`` written
+  at the end, from the smoothed poses);
+* ``--gltf OUT.glb``: the person's own skinned mesh animated by the track (:mod:`torchtrack.export.gltf`);
+* ``--smooth default|strong``: the outputs above are one-euro filtered (:mod:`torchtrack.export.smoothing`);
+  the chunks keep the tracker's unsmoothed results;
 * ``overlay.png``: a strip of frames, depth with the projected skeleton (``--video``
   adds ``overlay.mp4`` of every frame); both drawn at the end from the stored results;
 * ``summary.json``: frame count, speed, confidence, lost frames by reason and the bad
@@ -91,6 +100,14 @@ def add_parser(sub) -> None:
                                                                        "atomically (default 50)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last complete chunk "
                                                           "(same options); the results equal an uninterrupted run's")
+    p.add_argument("--gltf", metavar="OUT.glb", help="also write the tracked person's own skinned mesh, animated, as "
+                                                     "glTF (.glb binary or .gltf; see `torchtrack export`)")
+    p.add_argument("--joints", nargs="+", choices=("k4a", "coco17", "smpl24"), default=(), metavar="SET",
+                   help="also write standard joint sets (k4a, coco17, smpl24): joints_<SET>.csv and arrays in "
+                        "tracking.npz")
+    p.add_argument("--smooth", choices=("off", "default", "strong"), default="off",
+                   help="one-euro smoothing of the output pose (default off; the tracker itself is never "
+                        "smoothed; lag about 20 / 35 ms, see README)")
     from ..viz.cli_args import add_rerun_arguments
 
     add_rerun_arguments(p)
@@ -128,6 +145,8 @@ def _check_usage(args) -> None:
                              ("--threads", args.threads, 1)):
         if value < low:
             raise UsageError(f"{flag} must be >= {low}, got {value}")
+    if getattr(args, "gltf", None) and Path(args.gltf).suffix.lower() not in (".glb", ".gltf"):
+        raise UsageError(f"--gltf {args.gltf}: the file must end in .glb or .gltf")
     from ..sensor.sources import is_live
 
     if args.resume and is_live(args.sequence):
@@ -149,7 +168,7 @@ def _settings(args, seq, body, db, start: int, stop: int) -> dict:
             "db": None if db is None else str(Path(args.db).resolve()),
             "db_fingerprint": None if db is None else fingerprint(db.poses, db.features, db.actor_checksum),
             "start": start, "stop": stop, "chunk": args.chunk, "threads": args.threads,
-            "mesh_every": args.mesh_every}
+            "mesh_every": args.mesh_every, "smooth": getattr(args, "smooth", "off")}
 
 
 def _bones():
@@ -264,13 +283,14 @@ def _track_frames(seq, index: list[int], tracker, store, prog: _Progress, args, 
         t_run, done = time.perf_counter(), 0
         for n in range(prog.position, len(index)):
             t0 = time.perf_counter()
-            row, r = _frame(seq, index[n], tracker, prog, args.strict)
+            row, r = _frame(seq, index[n], tracker, prog, args.strict, model)
             prog.rows.append(row)
             prog.last, prog.position = row, n + 1
             if r is not None:
                 for k, v in r.timings.__dict__.items():
                     prog.stage_ms[k] = prog.stage_ms.get(k, 0.0) + v
-                if args.mesh_every and n % args.mesh_every == 0 and r.vertices is not None:
+                smoothed = getattr(args, "smooth", "off") != "off"  # then the meshes are written at the end
+                if args.mesh_every and n % args.mesh_every == 0 and r.vertices is not None and not smoothed:
                     write_ply(out / "meshes" / f"frame_{index[n]:06d}.ply", r.vertices, model.faces)
             if viz is not None:
                 viz.log_row(seq, row, r)
@@ -282,7 +302,7 @@ def _track_frames(seq, index: list[int], tracker, store, prog: _Progress, args, 
             bar.set_postfix(fps=f"{done / (time.perf_counter() - t_run):.1f}", conf=f"{row.confidence:.2f}")
 
 
-def _frame(seq, i: int, tracker, prog: _Progress, strict: bool):
+def _frame(seq, i: int, tracker, prog: _Progress, strict: bool, model=None):
     """(FrameRow, TrackResult or None) of frame i; a bad input frame is a lost row (raised
     with ``strict``) and is not shown to the tracker."""
     from ..sensor.depth_io import check_depth_frame
@@ -300,7 +320,12 @@ def _frame(seq, i: int, tracker, prog: _Progress, strict: bool):
         prog.warned += 1
         return _bad_row(i, float(seq.timestamps[i]), prog.last, exc, seq.camera), None
     r = tracker.step(frame.depth)
-    return _result_row(i, frame.timestamp, r), r
+    row = _result_row(i, frame.timestamp, r)
+    if model is not None:
+        from ..export.results import frame_joint_confidence
+
+        row.joint_confidence = frame_joint_confidence(model, frame.depth, seq.camera, r)
+    return row, r
 
 
 def _frame_source(seq, i: int):
@@ -359,9 +384,12 @@ def _write_outputs(out: Path, store, prog: _Progress, model, tracker, seq, index
                    "run_frames": len(index)}
         atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
         return summary
+    from ..export.results import ChunkSmoother
+
+    smoother = ChunkSmoother(model, tracker.actor, getattr(args, "smooth", "off"))
     with _Tables(out) as tables:
         for k in range(len(store.files())):
-            a = store.load(k)
+            a = smoother(store.load(k))
             for key in PER_FRAME:
                 parts[key].append(a[key])
             for name, v in zip(a["stage_names"].tolist(), a["stage_ms_sum"].tolist()):
@@ -372,7 +400,8 @@ def _write_outputs(out: Path, store, prog: _Progress, model, tracker, seq, index
     T_all = res["T_cam_from_world_per_frame"]
     finite = np.isfinite(T_all).all(axis=(1, 2))
     T_end = T_all[finite][-1] if finite.any() else np.full((4, 4), np.nan)
-    save_npz_checked(out / "tracking.npz", {**res, "T_cam_from_world": T_end})
+    save_npz_checked(out / "tracking.npz", {**res, "T_cam_from_world": T_end,
+                                            **_exports(out, res, model, tracker.actor, args)})
     times = res["timestamps"]
     fps = 1.0 / max(float(np.median(np.diff(times))), 1e-3) if len(times) > 1 else 30.0
     _write_bvh(out / "motion.bvh", model, tracker.actor, res["pose"], fps)
@@ -381,6 +410,23 @@ def _write_outputs(out: Path, store, prog: _Progress, model, tracker, seq, index
     summary["run_frames"] = len(index)
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _exports(out: Path, res: dict, model, body, args) -> dict:
+    """--joints (CSV files; their arrays go into tracking.npz), --gltf, and with --smooth the
+    meshes (posed from the smoothed poses)."""
+    from ..export import results as ex
+
+    arrays: dict = {}
+    for name in getattr(args, "joints", ()) or ():
+        a = ex.joint_set_arrays(name, res, model, body)
+        ex.write_joint_set_csv(out / f"joints_{name}.csv", name, a, res)
+        arrays.update(a)
+    if getattr(args, "gltf", None):
+        ex.write_track_gltf(args.gltf, res, model, body)
+    if getattr(args, "smooth", "off") != "off" and args.mesh_every:
+        ex.write_smoothed_meshes(out, res, model, body, args.mesh_every)
+    return arrays
 
 
 class _Tables:
@@ -398,13 +444,16 @@ class _Tables:
         self.joints = self._stack.enter_context(atomic_open(self.out / "joints.csv"))
         self.poses = self._stack.enter_context(atomic_open(self.out / "poses.csv"))
         jcols = [f"{n}_{c}" for n in sk.JOINT_NAMES for c in "xyz"]
-        self.joints.write("frame,time_s,confidence,lost," + ",".join(jcols + [f"cam_{c}" for c in jcols]) + "\n")
+        ccols = [f"conf_{n}" for n in sk.JOINT_NAMES]
+        self.joints.write("frame,time_s,confidence,lost," + ",".join(jcols + [f"cam_{c}" for c in jcols] + ccols)
+                          + "\n")
         self.poses.write("frame,time_s," + ",".join(sk.DOF_NAMES) + "\n")
         return self
 
     def write(self, a: dict) -> None:
         n = len(a["frames"])
-        jv = np.concatenate([a["joints"].reshape(n, -1), a["joints_camera"].reshape(n, -1)], axis=1)
+        jv = np.concatenate([a["joints"].reshape(n, -1), a["joints_camera"].reshape(n, -1),
+                             a["joint_confidence"].reshape(n, -1)], axis=1)
         for f, t, c, lo, j, q in zip(a["frames"], a["timestamps"], a["confidence"], a["lost"], jv, a["pose"]):
             self.joints.write(f"{f},{t:.6f},{c:.4f},{int(lo)}," + ",".join(f"{v:.5f}" for v in j) + "\n")
             self.poses.write(f"{f},{t:.6f}," + ",".join(f"{v:.6f}" for v in q) + "\n")

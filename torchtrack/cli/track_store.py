@@ -45,7 +45,7 @@ RUN_FORMAT = "torchtrack-track-run"
 RUN_VERSION = 1
 #: Per-frame arrays of a chunk and of tracking.npz, in this order.
 PER_FRAME = ("frames", "timestamps", "pose", "joints", "joints_camera", "T_cam_from_world_per_frame",
-             "confidence", "lost", "score", "source", "lost_reason", "lost_problem")
+             "confidence", "lost", "score", "source", "lost_reason", "lost_problem", "joint_confidence")
 #: Why a frame is lost: the readers' faults plus the tracker's own two.
 LOST_REASONS = {**FRAME_FAULTS,
                 "no_person": "nobody in view (the tracker found no person in the frame)",
@@ -56,7 +56,8 @@ LOST_REASONS = {**FRAME_FAULTS,
 class FrameRow:
     """One frame of the run: frame index, time (s), pose (31,), joints and joints_camera (51, 3)
     metres, T (4, 4) T_cam_from_world, confidence, lost, score (m), source, and for a lost frame
-    its reason (a key of :data:`LOST_REASONS`) and the problem in words (empty when tracked)."""
+    its reason (a key of :data:`LOST_REASONS`) and the problem in words (empty when tracked), and
+    the per-joint confidence (51,) (:mod:`torchtrack.export.joint_confidence`; None: zeros)."""
 
     frame: int
     time: float
@@ -70,6 +71,11 @@ class FrameRow:
     source: str
     lost_reason: str = ""
     lost_problem: str = ""
+    joint_confidence: np.ndarray | None = None
+
+
+def _joint_confidence(r: FrameRow) -> np.ndarray:
+    return np.zeros(51, np.float32) if r.joint_confidence is None else np.asarray(r.joint_confidence, np.float32)
 
 
 def rows_to_arrays(rows: list[FrameRow]) -> dict[str, np.ndarray]:
@@ -85,7 +91,8 @@ def rows_to_arrays(rows: list[FrameRow]) -> dict[str, np.ndarray]:
             "score": np.asarray([r.score for r in rows], np.float32),
             "source": np.asarray([r.source for r in rows], dtype=str),
             "lost_reason": np.asarray([r.lost_reason for r in rows], dtype=str),
-            "lost_problem": np.asarray([r.lost_problem for r in rows], dtype=str)}
+            "lost_problem": np.asarray([r.lost_problem for r in rows], dtype=str),
+            "joint_confidence": np.stack([_joint_confidence(r) for r in rows])}
 
 
 def arrays_to_rows(arrays: dict[str, np.ndarray]) -> list[FrameRow]:
@@ -93,7 +100,8 @@ def arrays_to_rows(arrays: dict[str, np.ndarray]) -> list[FrameRow]:
     return [FrameRow(int(arrays["frames"][i]), float(arrays["timestamps"][i]), arrays["pose"][i],
                      arrays["joints"][i], arrays["joints_camera"][i], arrays["T_cam_from_world_per_frame"][i],
                      float(arrays["confidence"][i]), bool(arrays["lost"][i]), float(arrays["score"][i]),
-                     str(arrays["source"][i]), str(arrays["lost_reason"][i]), str(arrays["lost_problem"][i]))
+                     str(arrays["source"][i]), str(arrays["lost_reason"][i]), str(arrays["lost_problem"][i]),
+                     arrays["joint_confidence"][i] if "joint_confidence" in arrays else None)
             for i in range(len(arrays["frames"]))]
 
 

@@ -58,8 +58,13 @@ JOINT_PARTS: tuple[str, ...] = tuple(_part(n) for n in sk.JOINT_NAMES)
 
 #: Logistic-model coefficients, in the order of :func:`feature_matrix`'s columns: the 6 category
 #: fractions of the joint's own region, the same of its parent's, the frame confidence, then
-#: one bias per part of :data:`PARTS`. Fitted by ``scripts/bench_export.py --fit`` (see README).
-COEFFICIENTS = np.zeros(2 * len(CATEGORIES) + 1 + len(PARTS))
+#: one bias per part of :data:`PARTS`. Fitted by ``scripts/bench_export.py --fit`` on actors M1, F1, M3
+#: (3 s clips of D1-D4, 320x240, Kinect v1 noise, the quick personalised tracker); the calibration
+#: table on the held-out actors M2, F2 is in the README.
+COEFFICIENTS = np.array([1.1225, -3.6824, -4.6963, 0.5266, -5.0422, -3.7002,  # own region
+                         0.0929, -6.9112, -4.5113, -3.2023, -1.6244, 0.6843,  # parent's region
+                         13.6107,  # frame confidence
+                         -1.7429, -2.2494, -2.0927, -3.0349, -2.8893, -3.4628])  # torso head arm hand leg foot
 
 
 @dataclass(frozen=True)

@@ -65,7 +65,8 @@ import torch
 from ..body import skeleton as sk
 from ..errors import TorchtrackError
 
-__all__ = ["JOINT_SETS", "KINDS", "SetJoint", "joint_set", "landmark_vertices", "map_confidence", "map_joints"]
+__all__ = ["JOINT_SETS", "KINDS", "LANDMARKS", "SetJoint", "joint_set", "landmark_positions", "landmark_vertices",
+           "map_confidence", "map_joints", "posed_landmarks"]
 
 KINDS = ("joint", "interpolated", "surface")
 NECK_W = 0.72
@@ -186,22 +187,37 @@ def _source_index(sj: SetJoint) -> tuple[int, int, float]:
     return a, b, sj.w
 
 
-def map_joints(name: str, joints, vertices=None, model=None) -> np.ndarray:
+def landmark_positions(model, vertices) -> np.ndarray:
+    """Face landmarks (T, 5, 3) in :data:`LANDMARKS` order from posed vertices (T, P, 3)."""
+    return np.asarray(vertices)[:, list(landmark_vertices(model).values())]
+
+
+def posed_landmarks(model, actor, poses: torch.Tensor, chunk: int = 256) -> np.ndarray:
+    """Face landmarks (T, 5, 3) of ``actor`` posed by poses (T, 31) (for stored results)."""
+    idx = list(landmark_vertices(model).values())
+    rest = actor.rest_vertices.to(model.template)[None]
+    out = [np.zeros((0, len(idx), 3))]
+    with torch.no_grad():
+        for s in range(0, poses.shape[0], chunk):
+            v = model.pose_rest(rest, poses[s:s + chunk].to(model.template), normals=False).vertices
+            out.append(v[:, idx].double().cpu().numpy())
+    return np.concatenate(out)
+
+
+def map_joints(name: str, joints, landmarks=None) -> np.ndarray:
     """Joints (T, K, 3) of set ``name`` from skeleton joints (T, J, 3) and, for sets with face
-    landmarks, the posed vertices (T, P, 3) of the same frames and the ``model`` (for the
-    landmark vertex indices). Rows with NaN joints stay NaN."""
+    landmarks, the landmarks (T, 5, 3) of the same frames (:func:`landmark_positions`,
+    :func:`posed_landmarks`). Rows with NaN joints stay NaN."""
     joints = np.asarray(joints, np.float64)
     if joints.ndim != 3 or joints.shape[1:] != (sk.NUM_JOINTS, 3):
         raise TorchtrackError(f"joints must be (T, {sk.NUM_JOINTS}, 3), got {joints.shape}")
     sj = joint_set(name)
     out = np.empty((joints.shape[0], len(sj), 3))
-    lm = None
     for k, s in enumerate(sj):
         if s.kind == "surface":
-            if vertices is None or model is None:
-                raise TorchtrackError(f"joint set {name!r} has face landmarks: it needs the posed vertices")
-            lm = landmark_vertices(model) if lm is None else lm
-            out[:, k] = np.asarray(vertices[:, lm[s.sources[0]]], np.float64)
+            if landmarks is None:
+                raise TorchtrackError(f"joint set {name!r} has face landmarks: it needs the posed landmarks")
+            out[:, k] = np.asarray(landmarks, np.float64)[:, LANDMARKS.index(s.sources[0])]
         else:
             a, b, w = _source_index(s)
             out[:, k] = (1.0 - w) * joints[:, a] + w * joints[:, b]
@@ -221,13 +237,3 @@ def map_confidence(name: str, confidence) -> np.ndarray:
             a, b, _ = _source_index(s)
             cols.append(np.minimum(c[:, a], c[:, b]))
     return np.stack(cols, 1)
-
-
-def posed_vertices(model, actor, poses: torch.Tensor, chunk: int = 256) -> torch.Tensor:
-    """Vertices (T, P, 3) of ``actor`` posed by poses (T, 31) (for landmarks of stored results)."""
-    rest = actor.rest_vertices.to(model.template)[None]
-    out = []
-    with torch.no_grad():
-        for s in range(0, poses.shape[0], chunk):
-            out.append(model.pose_rest(rest, poses[s:s + chunk].to(model.template), normals=False).vertices)
-    return torch.cat(out) if out else torch.zeros(0, model.num_vertices, 3)
