@@ -174,3 +174,24 @@ def test_bad_inputs_give_clear_errors(body_model, m1, motion, tmp_path):
     with pytest.raises(TorchtrackError, match="must end in .glb"):
         write_gltf(tmp_path / "x.obj", anim)
     assert write_gltf(tmp_path / "x.gltf", anim).read_text().startswith("{")
+
+
+def test_export_command_writes_glb_and_joint_sets_and_names_bad_folders(tracked, tmp_path):
+    from .conftest import run_cli
+
+    out, res = tracked
+    dest = tmp_path / "exp"
+    assert run_cli(["export", str(out), "--gltf", str(dest / "again.glb"), "--joints", "coco17",
+                    "--out", str(dest)]) == 0
+    for f in (0, len(res["frames"]) - 1):
+        assert np.abs(pose_from_file(dest / "again.glb", f) - pose_from_file(out / "track.glb", f)).max() < 1e-6
+    with np.load(dest / "joints_coco17.npz", allow_pickle=False) as z:
+        assert np.array_equal(z["joints_coco17"], res["joints_coco17"])
+    with pytest.raises(TorchtrackError, match=r"tracking.npz: missing"):
+        run_cli(["export", str(tmp_path), "--gltf", str(tmp_path / "x.glb")])
+    from torchtrack.cli import UsageError
+
+    with pytest.raises(UsageError, match="not the body"):
+        run_cli(["export", str(out), "--gltf", str(tmp_path / "x.glb"), "--actor", "F1"])
+    with pytest.raises(UsageError, match="nothing to export"):
+        run_cli(["export", str(out)])
