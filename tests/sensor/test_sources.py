@@ -192,6 +192,7 @@ def test_convert_cli_recording_to_sequence(mkv, tmp_path):
 
 
 @pytest.mark.realdata
+@pytest.mark.slow  # opt-in: pytest -m realdata
 def test_real_azure_kinect_recording(shared_data):
     """The pyk4a test recording: one capture, depth at device time 800222 us (pyk4a's own
     test expects depth_timestamp_usec == 800222), NFOV unbinned, intrinsics from the

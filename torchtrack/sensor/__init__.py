@@ -16,6 +16,7 @@ from .noise import KinectV1Noise
 from .render import RenderResult, render_depth, vertex_visibility
 from .scene import Plane, SceneRender, default_room, floor_plane, render_planes, render_scene, wall_plane
 from .segment import Segmentation, segment_foreground
+from . import sources  # noqa: E402,F401 - registers the recording and live-camera openers with open_sequence
 
 __all__ = [
     "PinholeCamera", "Projection", "CAMERA_PRESETS", "camera_preset", "look_at", "transform_points",

@@ -467,19 +467,20 @@ def _with_frame(read, index: int, *args):
         raise
 
 
+SOURCE_OPENERS: list = []  # filled by torchtrack.sensor.sources (RealSense, Azure Kinect, live)
+
+
 def open_sequence(path: str | Path, camera: PinholeCamera | None = None, **kwargs) -> DepthSequence:
     """Open a sequence folder (camera.json inside), an .npy/.npz stack, a single 16-bit depth PNG
     (one frame) or a folder of raw frames.
 
     Stacks, PNGs and raw frames carry no intrinsics: pass ``camera`` (or put a camera.json beside them).
-    RealSense (.db3/.bag) and Azure Kinect (.mkv) recordings and live cameras (``realsense:``,
-    ``k4a:``; ``max_frames=``) are read by :mod:`torchtrack.sensor.sources`.
+    Recordings and live cameras go to the openers in :data:`SOURCE_OPENERS` (:mod:`.sources`).
     """
-    from .sources import open_source
-
-    source = open_source(path, camera, kwargs.pop("max_frames", None))
-    if source is not None:
-        return source
+    for opener in SOURCE_OPENERS:  # (spec, camera, max_frames) -> DepthSequence or None
+        if (source := opener(path, camera, kwargs.get("max_frames"))) is not None:
+            return source
+    kwargs.pop("max_frames", None)
     path = Path(path)
     if not path.exists():
         raise DataFileError(path, "not found (expected a sequence folder, an .npy/.npz stack, a 16-bit depth PNG "

@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import logging
+import time
 from pathlib import Path
 
 log = logging.getLogger(__name__)
+
+#: {"frames", "seconds"} of the last closed StreamLogger: the logging's own cost (benchmarks).
+LAST_RUN: dict = {}
 
 
 def add_rerun_arguments(p) -> None:
@@ -38,17 +42,25 @@ class StreamLogger:
         from .rerun_log import RerunLogger
 
         self.logger = RerunLogger(camera, faces, bones, path=path, spawn=spawn, config=config)
+        self.seconds, self.frames = 0.0, 0
 
     def log_row(self, seq, row, result) -> None:
         from ..sensor.depth_io import FrameError
 
+        t0 = time.perf_counter()
         try:
             depth = seq[row.frame].depth
         except FrameError:
             depth = None
         self.logger.log_frame(row.frame, row.time, depth, result, row.lost_reason)
+        self.seconds += time.perf_counter() - t0
+        self.frames += 1
 
     def close(self) -> None:
+        t0 = time.perf_counter()
         path = self.logger.close()
+        self.seconds += time.perf_counter() - t0
+        LAST_RUN.update(frames=self.frames, seconds=self.seconds)
+        log.info("rerun: %d frames logged, %.1f ms per frame", self.frames, 1000 * self.seconds / max(self.frames, 1))
         if path is not None:
             log.info("wrote %s (open it with: rerun %s)", path, path)

@@ -2,7 +2,8 @@
 Kinect / Orbbec Femto recordings (.mkv) and live cameras (``realsense:``, ``k4a:``).
 
 :func:`open_source` picks the reader from a source string or path; it returns None for
-anything else, which :func:`torchtrack.sensor.depth_io.open_sequence` then opens itself.
+anything else. It is registered in ``depth_io.SOURCE_OPENERS`` (importing :mod:`torchtrack.sensor`
+does it), so :func:`torchtrack.sensor.depth_io.open_sequence` reads every source.
 Every source is a :class:`~torchtrack.sensor.depth_io.DepthSequence` (float32 metres, a
 camera with the recording's intrinsics, timestamps in seconds). The optional packages are
 imported only when a source needs them (:class:`MissingExtraError` names the extra).
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..depth_io import SOURCE_OPENERS
 from ._common import MissingExtraError, RecordedSequence, require
 from .live import LIVE_PREFIXES, LiveSequence, open_live
 
@@ -49,3 +51,7 @@ def open_source(spec, camera=None, max_frames: int | None = None):
 
         return read_k4a_mkv(path, camera)
     return None
+
+
+if open_source not in SOURCE_OPENERS:
+    SOURCE_OPENERS.append(open_source)
