@@ -38,10 +38,14 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--no-mocap", action="store_true", help="databases without the shipped mocap poses (A/B)")
     ap.add_argument("--free-space-weight", type=float, default=None, help="tracker free-space weight (A/B)")
+    ap.add_argument("--local-free-space-weight", type=float, default=None,
+                    help="weight of the local optimisation's free-space term (A/B)")
     ap.add_argument("--limb-candidates", type=int, default=None, help="tracker per-limb hypotheses (A/B)")
     ap.add_argument("--subjects", type=int, nargs="+", default=[131, 7],
                     help="CMU subjects of the clips (default the test subjects 131 and 7; a training subject, "
                          "e.g. 6, makes a validation run and is left out of the databases)")
+    ap.add_argument("--trackers", nargs="+", default=list(RealMotionConfig.trackers),
+                    choices=["personalised", "baseline"])
     ap.add_argument("--pictures", default=None, help="folder for one picture per clip of its worst frame")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -49,7 +53,9 @@ def main() -> None:
     cfg = RealMotionConfig(actors=tuple(args.actors), seconds=args.seconds, view=args.view,
                            camera_known=not args.camera_unknown, db_size=args.db_size, max_trials=args.max_trials,
                            mocap=not args.no_mocap, free_space_weight=args.free_space_weight,
-                           limb_candidates=args.limb_candidates, subjects=tuple(args.subjects))
+                           limb_candidates=args.limb_candidates,
+                           local_free_space_weight=args.local_free_space_weight, subjects=tuple(args.subjects),
+                           trackers=tuple(args.trackers))
     res = run_real_motion(cfg, pictures=args.pictures)
     clips, joints = summary_tables(res)
     modes = failure_table(res)

@@ -1,130 +1,133 @@
-"""The free-space term of the hypothesis score: a slow per-point twin, and what it measures
-on a rendered frame (the true pose occupies no empty space, a wrong arm does)."""
+"""The local optimisation's free-space term against closed forms and autograd."""
 
+import copy
 import math
 
-import numpy as np
+import pytest
 import torch
 
+from torchtrack.body import Actor
+from torchtrack.body import poses as named_poses
 from torchtrack.track import fusion as fu
+from torchtrack.track import free_space as fs
 from torchtrack.track import local_opt as lo
 
+pytestmark = pytest.mark.usefixtures("one_thread")
 
-def _frame(body_model, m1, camera, pose, floor=False):
-    from torchtrack.sensor.scene import floor_plane, render_scene
 
-    with torch.no_grad():
-        v = body_model.pose_rest(m1.rest_vertices[None], pose[None], normals=False).vertices
-    sc = render_scene(v, body_model.faces, camera, [floor_plane(0.0)] if floor else [])
-    depth, mask = sc.depth[0], sc.body_mask[0].numpy()
-    obs, _ = fu.build_observation(depth, camera, mask, lo.SpaceMap.identity(), torch.Generator().manual_seed(0))
+def _observation(model, actor, pose, camera, gen, raw=None):
+    from torchtrack.sensor.render import render_depth
+
+    out = model.pose_rest(actor.rest_vertices[None], pose)
+    depth = render_depth(out.vertices, model.faces, camera).depth[0]
+    obs, _ = fu.build_observation(depth, camera, (depth > 0).numpy(), lo.SpaceMap.identity(), gen, 2500)
+    if raw is not None:
+        obs.raw_depth = raw
     return obs
 
 
-def _slow_violation(points, obs, cfg):
-    """Per point: project, nearest foreground pixel by brute force, the rule of the docstring."""
-    fg = np.argwhere(obs.depth.numpy() > 0)  # (K, 2) rows, cols
-    H, W = obs.depth.shape
-    out = []
-    for p in points:
-        pc = obs.camera.world_to_camera(p.double())
-        z = float(pc[2])
-        u = round(obs.camera.fx * float(pc[0]) / z + obs.camera.cx)
-        v = round(obs.camera.fy * float(pc[1]) / z + obs.camera.cy)
-        near, far = obs.depth_range.near, obs.depth_range.far
-        if not (0 <= u < W and 0 <= v < H) or not near <= z <= far:
-            out.append(0.0)
-            continue
-        seen = float(obs.depth[v, u])
-        if seen > 0:
-            out.append(min(max(seen - z - cfg.occlusion_tol, 0.0), cfg.cap))
-        elif obs.raw_depth is not None and float(obs.raw_depth[v, u]) > 0 and \
-                z >= float(obs.raw_depth[v, u]) - cfg.occlusion_tol:
-            out.append(0.0)
-        else:
-            d = float(np.sqrt(((fg - [v, u]) ** 2).sum(1)).min())
-            out.append(min(max(d - cfg.free_space_margin_px, 0.0) * z / obs.camera.fx, cfg.cap))
-    return torch.tensor(out)
+def test_toward_silhouette_points_at_a_disc():
+    H, W, cy, cx, R = 60, 80, 30.0, 40.0, 8.0
+    yy, xx = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    mask = (yy - cy) ** 2 + (xx - cx) ** 2 <= R * R
+    dist = fs.silhouette_distance(mask)
+    rows, cols = torch.tensor([5, 30, 55, 10]), torch.tensor([40, 75, 70, 5])
+    d = fs.toward_silhouette(dist, rows, cols)
+    want = torch.stack((cx - cols.double(), cy - rows.double()), -1)
+    want = want / want.norm(dim=-1, keepdim=True)
+    assert float((d * want).sum(-1).min()) > math.cos(math.radians(8))
+    # the map is the distance to the disc: r - R within a pixel
+    r = ((rows.double() - cy) ** 2 + (cols.double() - cx) ** 2).sqrt()
+    assert torch.allclose(dist[rows, cols].double(), r - R, atol=1.0)
 
 
-def test_free_space_matches_a_slow_twin(body_model, m1, camera):
-    from torchtrack.body import poses as named_poses
-
-    pose = named_poses.calibration_pose()[0]
-    obs = _frame(body_model, m1, camera, pose, floor=True)  # floor pixels: raw depth behind the points
-    g = torch.Generator().manual_seed(3)
-    centre = obs.centroid
-    pts = centre + torch.randn(300, 3, generator=g) * torch.tensor([0.5, 0.6, 0.6])  # around and in front
-    cfg = fu.FusionConfig()
-    fast = fu.free_space_violation(pts, obs, fu.background_distance(obs.depth > 0), cfg)
-    slow = _slow_violation(pts, obs, cfg)
-    assert torch.allclose(fast, slow.to(fast), atol=1e-5)
-    assert (fast > 0).sum() > 30 and (fast == 0).sum() > 30  # both cases are exercised
-
-
-def test_free_space_penalises_an_arm_where_the_depth_is_empty(body_model, m1, camera):
-    from torchtrack.body import poses as named_poses
-    from torchtrack.body import skeleton as sk
-
-    true = named_poses.calibration_pose()[0]
-    obs = _frame(body_model, m1, camera, true)
-    wrong = true.clone()
-    wrong[sk.DOF_NAMES.index("shoulder_l_abduct")] += math.radians(60)
+@pytest.fixture(scope="module")
+def setup(body_model):
+    actor = Actor.benchmark(body_model, "F1")
     ids = lo.tracking_vertex_ids(body_model, 600)
-    tpl = lo.body_template(body_model, m1.rest_vertices.to(body_model.template), ids)
-    posed = lo.pose_body(body_model, lo.stack_templates([tpl], [0, 0]), torch.stack([true, wrong]))
-    sc = fu.score_hypotheses(posed, torch.tensor([0, 0]), [obs], fu.FusionConfig(free_space_weight=1.0))
-    assert float(sc.free_space[0]) < 0.002  # the true pose stands in its own silhouette
-    assert float(sc.free_space[1]) > 3 * float(sc.free_space[0]) + 0.002
-    off = fu.score_hypotheses(posed, torch.tensor([0, 0]), [obs], fu.FusionConfig(free_space_weight=0.0))
-    assert torch.allclose(sc.score - off.score, sc.free_space)
-    assert float(sc.score[1] - sc.score[0]) > float(off.score[1] - off.score[0])  # it separates them more
+    return actor, ids
 
 
-def test_limb_composites_swap_exactly_one_limb():
-    g = torch.Generator().manual_seed(0)
-    base, donors = torch.randn(31, generator=g), torch.randn(3, 31, generator=g)
-    out = fu.limb_composites(base, donors)
-    assert out.shape == (4 * 3, 31)
-    for k, dofs in enumerate(fu.LIMB_DOFS.values()):
-        for d in range(3):
-            q = out[k * 3 + d]
-            cols = torch.tensor(dofs)
-            assert torch.equal(q[cols], donors[d, cols])
-            rest = torch.ones(31, dtype=torch.bool)
-            rest[cols] = False
-            assert torch.equal(q[rest], base[rest])
-    assert sorted(i for d in fu.LIMB_DOFS.values() for i in d) == list(range(11, 31))
+def test_pairs_only_over_free_background(body_model, setup, camera, gen):
+    actor, ids = setup
+    tpl = lo.body_template(body_model, actor.rest_vertices, ids)
+    q_true = named_poses.calibration_pose()
+    obs = _observation(body_model, actor, q_true, camera, gen)
+    q = q_true.clone()
+    q[0, 0] += 0.15  # 15 cm sideways: one flank sticks out of the silhouette
+    posed = lo.pose_body(body_model, tpl, q)
+    cfg = fs.FreeSpaceConfig(weight=1.0)
+    pairs = fs.free_space_pairs(posed.vertices, [obs], cfg)
+    active = pairs.weight[0] > 0
+    assert 20 < int(active.sum()) < 400
+    # every paired vertex projects onto background, farther than the margin from the person
+    proj = camera.project(posed.vertices[0][active][None])
+    u, v = proj.pixels[0, :, 0].round().long(), proj.pixels[0, :, 1].round().long()
+    assert bool((obs.depth[v, u] == 0).all())
+    # the residual is the image-plane distance to the silhouette in metres (dist * z / f)
+    r = fs._residuals(posed.vertices, pairs)[0][active].norm(dim=-1)
+    want = fs.silhouette_distance(obs.depth > 0)[v, u] * proj.depth[0] / camera.fx
+    assert torch.allclose(r, want.to(r), rtol=0.05, atol=0.004)
+    # with the true pose nothing (beyond ragged edges) sticks out
+    posed0 = lo.pose_body(body_model, tpl, q_true)
+    assert int((fs.free_space_pairs(posed0.vertices, [obs], cfg).weight[0] > 0).sum()) <= 3
+    # a removed surface 3 cm behind every vertex (contact: the nearest vertex of each pixel, + 3 cm) or an
+    # occluder in front of them all: no evidence
+    proj_all = camera.project(posed.vertices)
+    H, W = obs.depth.shape
+    pix = (proj_all.pixels[0, :, 1].round().long().clamp(0, H - 1) * W
+           + proj_all.pixels[0, :, 0].round().long().clamp(0, W - 1))
+    contact = torch.full((H * W,), float("inf")).scatter_reduce(0, pix, proj_all.depth[0] + 0.03, "amin")
+    contact = torch.where(torch.isinf(contact), torch.zeros_like(contact), contact).reshape(H, W)
+    for raw in (contact, torch.full_like(obs.depth, 0.5)):
+        obs_raw = _observation(body_model, actor, q_true, camera, gen, raw=raw)
+        assert int((fs.free_space_pairs(posed.vertices, [obs_raw], cfg).weight[0] > 0).sum()) == 0
+    # a far wall (3 m behind) is no excuse: the pairs stay
+    obs_far = _observation(body_model, actor, q_true, camera, gen, raw=torch.where(contact > 0, contact + 3.0, contact))
+    assert torch.equal(fs.free_space_pairs(posed.vertices, [obs_far], cfg).weight > 0, pairs.weight > 0)
 
 
-def test_tracker_with_limb_hypotheses_tracks(body_model, m1, small_db, camera, one_thread):
-    from dataclasses import replace
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_system_is_the_gradient_of_the_energy(body_model, setup, camera, gen):
+    actor, ids = setup
+    m64 = copy.deepcopy(body_model).double()
+    tpl = lo.body_template(m64, actor.rest_vertices.double(), ids)
+    q_true = named_poses.calibration_pose()
+    obs = _observation(body_model, actor, q_true, camera, gen)
+    q0 = q_true.double().clone()
+    q0[0, 0] += 0.12
+    q0[0, 5:] += 0.3 * torch.randn(26, generator=gen, dtype=torch.float64)
+    posed = lo.pose_body(m64, tpl, q0, jacobian=True)
+    cfg = fs.FreeSpaceConfig(weight=1.0, delta=0.02)  # some residuals beyond delta: the Huber branch too
+    pairs = fs.free_space_pairs(posed.vertices, [obs], cfg)
+    d = fs._residuals(posed.vertices, pairs).norm(dim=-1)[pairs.weight > 0]
+    assert bool((d > cfg.delta).any()) and bool((d < cfg.delta).any())
+    H, g, e = fs.free_space_system(posed.vertices, posed.jacobian, pairs, cfg)
+    q = q0.clone().requires_grad_(True)
+    energy = fs.free_space_energy(lo.pose_body(m64, tpl, q).vertices, pairs, cfg)
+    (grad,) = torch.autograd.grad(energy.sum(), q)
+    assert torch.allclose(e, energy.detach())
+    assert torch.allclose(g, grad, rtol=1e-6, atol=1e-10 * float(grad.abs().max()))
+    # H is J^T W P J: symmetric positive semi-definite, and blind along the optical axis
+    assert torch.allclose(H, H.transpose(1, 2))
+    assert float(torch.linalg.eigvalsh(H[0]).min()) > -1e-10 * float(H.abs().max())
 
-    from torchtrack.synth.dataset import render_clip
-    from torchtrack.synth.motions import generate_motion, ground_poses, take_seed
-    from torchtrack.track.tracker import Tracker, TrackerConfig
-    from torchtrack.sensor.scene import default_room
 
-    mo = generate_motion("D2", 0.7, take_seed(0, 2, "D2"), model=body_model)
-    q = ground_poses(body_model, m1.rest_vertices, mo.poses, mo.lift)
-    joints = body_model.pose_rest(m1.rest_vertices[None].expand(q.shape[0], -1, -1), q, normals=False).joints
-    depth = render_clip(body_model, m1, q, camera, planes=default_room()).depth
-    cfg = TrackerConfig()
-    cfg = replace(cfg, lookup_every=1, fusion=replace(cfg.fusion, limb_candidates=3, free_space_weight=1.0))
-    tracker = Tracker(body_model, m1, small_db, camera, cfg)
-    err = [float((tracker.step(depth[t]).joints - joints[t]).norm(dim=-1).mean()) for t in range(depth.shape[0])]
-    assert np.mean(err) < 0.04, err
-
-
-def test_limb_hypotheses_take_the_best_scored_donors_of_each_stream():
-    g = torch.Generator().manual_seed(1)
-    q_db = torch.randn(6, 31, generator=g)
-    st_db = torch.tensor([0, 0, 0, 1, 1, 1])
-    sc_db = torch.tensor([0.3, 0.1, 0.2, 0.05, 0.5, 0.04])
-    local = torch.randn(2, 31, generator=g)
-    poses, owner = fu.limb_hypotheses(q_db, sc_db, st_db, [0, 1], local, 2)
-    assert poses.shape == (16, 31) and owner.tolist() == [0] * 8 + [1] * 8
-    assert torch.equal(poses[:8], fu.limb_composites(local[0], q_db[[1, 2]]))
-    assert torch.equal(poses[8:], fu.limb_composites(local[1], q_db[[5, 3]]))
-    none, who = fu.limb_hypotheses(q_db, sc_db, st_db, [0, 1], local, 0)
-    assert none.shape == (0, 31) and who.numel() == 0
+def test_a_step_reduces_free_space(body_model, setup, camera, gen):
+    """A damped Gauss-Newton step on the term alone pulls the body back into its silhouette."""
+    actor, ids = setup
+    tpl = lo.body_template(body_model, actor.rest_vertices, ids)
+    q_true = named_poses.calibration_pose()
+    obs = _observation(body_model, actor, q_true, camera, gen)
+    q = q_true.clone()
+    q[0, 0] += 0.10
+    cfg = fs.FreeSpaceConfig(weight=1.0)
+    posed = lo.pose_body(body_model, tpl, q, jacobian=True)
+    pairs = fs.free_space_pairs(posed.vertices, [obs], cfg)
+    H, g, e0 = fs.free_space_system(posed.vertices, posed.jacobian, pairs, cfg)
+    H = H + 1e-3 * torch.eye(31) * H.diagonal(dim1=1, dim2=2).amax()
+    step = -torch.linalg.solve(H, g[..., None])[..., 0]
+    q1 = q + step
+    e1 = fs.free_space_energy(lo.pose_body(body_model, tpl, q1).vertices, pairs, cfg)
+    assert float(e1) < 0.5 * float(e0)
+    assert float(q1[0, 0]) < float(q[0, 0]) - 0.03  # moved back towards the true position

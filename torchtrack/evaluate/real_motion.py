@@ -74,6 +74,8 @@ class RealMotionConfig:
     mocap: bool = True
     #: the trackers' free-space weight (:class:`torchtrack.track.fusion.FusionConfig`); None: default
     free_space_weight: float | None = None
+    #: the weight of the local optimisation's free-space term (:mod:`torchtrack.track.free_space`); None: default
+    local_free_space_weight: float | None = None
     #: the trackers' per-limb hypotheses (:class:`torchtrack.track.fusion.FusionConfig`); None: default
     limb_candidates: int | None = None
 
@@ -183,6 +185,9 @@ def _track(kind: str, model, clip: RealClip, db, camera: PinholeCamera, cfg: Rea
     tc = TrackerConfig()
     if cfg.free_space_weight is not None:
         tc = replace(tc, fusion=replace(tc.fusion, free_space_weight=cfg.free_space_weight))
+    if cfg.local_free_space_weight is not None:
+        tc = replace(tc, local=replace(tc.local, free_space=replace(tc.local.free_space,
+                                                                    weight=cfg.local_free_space_weight)))
     if cfg.limb_candidates is not None:
         tc = replace(tc, fusion=replace(tc.fusion, limb_candidates=cfg.limb_candidates))
     tracker = create_tracker(kind, model, actor, db, given, tc)
