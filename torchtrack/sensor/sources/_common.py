@@ -25,8 +25,9 @@ _HINTS = {
     "pyrealsense2": ("realsense", "pyrealsense2 also needs the system library libusb-1.0 "
                                   "(Debian/Ubuntu: apt-get install libusb-1.0-0)"),
     "av": ("k4a", "PyAV reads Azure Kinect / Orbbec Femto .mkv recordings without the native SDK"),
-    "pyk4a": ("k4a", "live Azure Kinect capture also needs pyk4a built against the Azure Kinect Sensor "
-                     "SDK (libk4a, libk4arecord), or Orbbec's K4A wrapper for a Femto camera"),
+    "pyk4a": (None, "pyk4a is not in the k4a extra: it compiles against the Azure Kinect Sensor SDK "
+                    "(libk4a, libk4arecord) or Orbbec's K4A wrapper for a Femto camera, so install one of "
+                    "those first; recordings (.mkv) need only torchtrack[k4a]"),
     "rerun": ("viewer", "rerun-sdk needs Python >= 3.11"),
 }
 

@@ -121,8 +121,8 @@ def _realsense(serial: str) -> Grabber:
     try:
         profile = pipeline.start(config)
     except RuntimeError as exc:
-        raise TorchtrackError(f"realsense:{serial}: no RealSense camera could be started ({exc}); is one plugged "
-                              "in (USB 3) and is libusb-1.0 installed?") from None
+        raise TorchtrackError(f"no RealSense camera could be started for 'realsense:{serial}' ({exc}); is one "
+                              "plugged in (USB 3) and is libusb-1.0 installed?") from None
     stream = profile.get_stream(rs.stream.depth).as_video_stream_profile()
     scale = clean_scale(profile.get_device().first_depth_sensor().get_depth_scale())
 
@@ -141,7 +141,7 @@ def _k4a(index: str) -> Grabber:
                                           synchronized_images_only=False), device_id=int(index or 0))
         device.start()
     except Exception as exc:  # noqa: BLE001 - pyk4a raises its own K4AException types
-        raise TorchtrackError(f"k4a:{index}: no Azure Kinect / Femto camera could be started ({exc})") from None
+        raise TorchtrackError(f"no Azure Kinect / Femto camera could be started for 'k4a:{index}' ({exc})") from None
     K = device.calibration.get_camera_matrix(pyk4a.CalibrationType.DEPTH)
     H, W = 576, 640
     camera = PinholeCamera(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], width=W, height=H, name="Azure Kinect live")
