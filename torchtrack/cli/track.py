@@ -107,7 +107,7 @@ def add_parser(sub) -> None:
                         "tracking.npz")
     p.add_argument("--smooth", choices=("off", "default", "strong"), default="off",
                    help="one-euro smoothing of the output pose (default off; the tracker itself is never "
-                        "smoothed; lag about 20 / 35 ms, see README)")
+                        "smoothed; measured lag about 22 / 42 ms, see README)")
     from ..viz.cli_args import add_rerun_arguments
 
     add_rerun_arguments(p)
