@@ -209,3 +209,16 @@ def test_real_azure_kinect_recording(shared_data):
     assert all(abs(g - w) <= 1e-6 for g, w in zip(seq.camera.intrinsics_tuple(), want))
     d = seq[0].depth
     assert 0.5 < (d > 0).float().mean() < 1.0 and 0.2 < float(d[d > 0].median()) < 4.0
+
+
+def test_frame_store_drops_frames_with_repeated_timestamps():
+    from torchtrack.sensor.sources._common import FrameStore, increasing
+
+    store = FrameStore((3, 4))
+    for i in range(6):
+        store.append(np.full((3, 4), i, np.uint16))
+    keep = increasing(np.array([0.0, 1.0, 1.0, 0.5, 2.0, 3.0]))
+    assert keep.tolist() == [True, True, False, False, True, True]
+    store.keep(keep)
+    store.append(np.full((3, 4), 9, np.uint16))
+    assert [int(store[i][0, 0]) for i in range(len(store))] == [0, 1, 4, 5, 9]

@@ -89,11 +89,16 @@ class FrameStore:
         """Keep only the frames where ``mask`` (len(self),) is true (rewrites the file)."""
         if mask.all():
             return
-        frames = [self[i].copy() for i in np.flatnonzero(mask)]
-        self._file.truncate(0)
-        self._count, self._map = 0, None
-        for f in frames:
-            self.append(f)
+        size = self.shape[0] * self.shape[1] * 2
+        self._file.flush()
+        for k, i in enumerate(np.flatnonzero(mask)):  # compacted in place: k <= i, nothing is overwritten early
+            if k != i:
+                self._file.seek(int(i) * size)
+                data = self._file.read(size)
+                self._file.seek(k * size)
+                self._file.write(data)
+        self._count, self._map = int(mask.sum()), None
+        self._file.truncate(self._count * size)
 
     def __getitem__(self, index: int) -> np.ndarray:
         if self._map is None:
