@@ -145,3 +145,46 @@ def test_find_pairs_observed_masks_only_mesh_to_cloud(model13):
     assert int((~mesh).sum()) == len(cloud)
     everything = find_pairs(v, surf, model13.faces, table, cloud)
     assert int((everything.cloud_ids < 0).sum()) == int(surf.visible.sum())
+
+
+def test_visible_vertices_match_ray_casting(model13, near_camera):
+    """``visible_vertices`` against an independent slow twin: one Embree ray from the camera centre to
+    every vertex; a vertex is visible when it projects into the image, the first hit along its ray
+    is not nearer than the vertex by more than the tolerance (camera depth), and its normal faces
+    the camera. Measured agreement 98.1 % (front) and 98.8 % (back) of the 6,449 vertices: the
+    z-buffer test looks at the 2 x 2 pixel centres around a projection, so vertices just behind an
+    occluding silhouette pass it; the bound allows twice the measured disagreement."""
+    import numpy as np
+    import trimesh
+    from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+    from torchtrack.fit import visible_vertices
+
+    g = torch.Generator().manual_seed(5)
+    out = model13(torch.randn(2, 13, generator=g), calibration_poses())
+    vis = visible_vertices(out.vertices, out.normals, model13.faces, near_camera, tol=0.01)
+    assert vis.shape == (2, model13.num_vertices) and vis.dtype == torch.bool
+    c = near_camera.position.double().numpy()
+    R = near_camera.T_cam_from_world[:3, :3].double().numpy()
+    for k in range(2):
+        V = out.vertices[k].double().numpy()
+        d = V - c
+        dist = np.linalg.norm(d, axis=1)
+        caster = RayMeshIntersector(trimesh.Trimesh(V, model13.faces.numpy(), process=False))
+        loc, ray, _ = caster.intersects_location(np.repeat(c[None], len(V), 0), d / dist[:, None],
+                                                 multiple_hits=False)
+        first = np.full(len(V), np.inf)
+        first[ray] = np.linalg.norm(loc - c, axis=1)
+        z = (d @ R.T)[:, 2]
+        unoccluded = first * z / dist >= z - 0.01
+        facing = (-d * out.normals[k].double().numpy()).sum(1) > 0
+        pix = near_camera.project(out.vertices[k]).pixels.double().numpy()
+        inside = ((pix > -0.5) & (pix < np.array([near_camera.width, near_camera.height]) - 0.5)).all(1)
+        ref = unoccluded & facing & inside
+        fast = vis[k].numpy()
+        assert ref.sum() > 1500  # a good part of the body is seen (the head is above the image)
+        assert (ref != fast).mean() < 0.04, (ref != fast).mean()
+        assert (ref & ~fast).sum() < 0.03 * ref.sum()
+    # without the facing test the visible set can only grow
+    no_facing = visible_vertices(out.vertices[:1], out.normals[:1], model13.faces, near_camera, facing=False)
+    assert bool((no_facing[0] | ~vis[0]).all()) and int(no_facing.sum()) >= int(vis[0].sum())

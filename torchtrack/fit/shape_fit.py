@@ -397,38 +397,70 @@ def _pose_prior(config: FitConfig) -> tuple[float, ...] | float:
     return tuple(w)
 
 
-def _icp(model, state: BodyState, clouds: list[FrameCloud], levels: Sequence[Level], config: FitConfig,
-         table: torch.Tensor, gen: torch.Generator, t0: float, log_e: list, log_t: list,
-         progress: _Progress | None = None, feet=None) -> tuple[BodyState, bool, int, int]:
-    """The multiscale ICP loop. Returns (state, converged, iterations, rounds)."""
-    mu, converged, its, rounds = None, False, 0, 0
+@dataclass(frozen=True)
+class IcpProblem:
+    """What every ICP round of one fit reads: the target clouds (K,), the vertex -> face table of
+    the mesh, the generator that draws the pairs (shared by all stages of a fit, so a fit is
+    reproducible for a seed) and the foot vertex ids (left, right) of the floor-contact term,
+    or None without it."""
+
+    clouds: list[FrameCloud]
+    table: torch.Tensor
+    generator: torch.Generator
+    feet: list[torch.Tensor] | None = None
+
+
+@dataclass
+class IcpRun:
+    """Outcome of :func:`_icp`: the final state; converged (a round of the last level settled);
+    LM iterations and ICP rounds run; energy (iterations,) after each LM iteration and time_s
+    (iterations,) seconds since ``t0`` at each (iterations of a round share its time linearly)."""
+
+    state: BodyState
+    converged: bool
+    iterations: int
+    rounds: int
+    energy: list[float]
+    time_s: list[float]
+
+
+def _icp(model, state: BodyState, problem: IcpProblem, levels: Sequence[Level], config: FitConfig,
+         t0: float | None = None, progress: _Progress | None = None) -> IcpRun:
+    """The multiscale ICP loop over ``levels`` from ``state``; times relative to ``t0`` (default: now)."""
+    t0 = time.perf_counter() if t0 is None else t0
+    run = IcpRun(state, False, 0, 0, [], [])
+    mu = None
     ref_poses = state.poses.clone()
-    indexes = [CloudIndex(c.points) for c in clouds]
+    indexes = [CloudIndex(c.points) for c in problem.clouds]
     for li, level in enumerate(levels):
         settings = replace(config.solver, delta=config.solver.delta if level.delta is None else level.delta,
                            active_shape=level.components, pose_prior=_pose_prior(config))
         for _ in range(level.rounds):
-            out = posed(model, state)
-            pairs = [_frame_pairs(model, out.vertices[k], out.normals[k], c, indexes[k], level, config, table,
-                                  gen, feet) for k, c in enumerate(clouds)]
-            before = state
-            state, trace, mu = lm_solve(model, state, pairs, settings, level.iterations, damping=mu,
-                                        ref_poses=ref_poses)
+            out = posed(model, run.state)
+            pairs = [_frame_pairs(model, out.vertices[k], out.normals[k], c, indexes[k], level, config,
+                                  problem.table, problem.generator, problem.feet)
+                     for k, c in enumerate(problem.clouds)]
+            before = run.state
+            run.state, trace, mu = lm_solve(model, run.state, pairs, settings, level.iterations, damping=mu,
+                                            ref_poses=ref_poses)
             mu = mu.clamp_min(config.solver.damping)  # new pairs: do not trust a tiny damping blindly
-            e = trace.energy.tolist()
-            now = time.perf_counter() - t0
-            start = log_t[-1] if log_t else 0.0
-            log_e.extend(e)
-            log_t.extend(start + (now - start) * (i + 1) / len(e) for i in range(len(e)))
-            its += trace.iterations
-            rounds += 1
+            _log_round(run, trace.energy.tolist(), time.perf_counter() - t0)
+            run.iterations += trace.iterations
+            run.rounds += 1
             if progress is not None:
-                progress.step(e[-1])
+                progress.step(run.energy[-1])
             # a round that hardly moved the parameters ends the level (the last level: converged)
-            if _settled(before, state, config):
-                converged = li == len(levels) - 1
+            if _settled(before, run.state, config):
+                run.converged = li == len(levels) - 1
                 break
-    return state, converged, its, rounds
+    return run
+
+
+def _log_round(run: IcpRun, energies: list[float], now: float) -> None:
+    """Append one round's LM energies, spreading the round's wall time linearly over them."""
+    start = run.time_s[-1] if run.time_s else 0.0
+    run.energy.extend(energies)
+    run.time_s.extend(start + (now - start) * (i + 1) / len(energies) for i in range(len(energies)))
 
 
 def _settled(a: BodyState, b: BodyState, config: FitConfig) -> bool:
@@ -437,18 +469,17 @@ def _settled(a: BodyState, b: BodyState, config: FitConfig) -> bool:
     return d_shape <= config.shape_tol and d_pose <= config.pose_tol
 
 
-def _guess_view(model, cloud: FrameCloud, config: FitConfig, table, gen, feet) -> tuple[str, float]:
-    """Try front and back with a short coarse fit; return the (name, yaw) of lower energy."""
+def _guess_view(model, cloud: FrameCloud, config: FitConfig, problem: IcpProblem) -> tuple[str, float]:
+    """Try front and back with a short coarse fit of ``cloud`` alone; return the (name, yaw) of lower energy."""
     best = None
+    one = replace(problem, clouds=[cloud])
     for view in ("front", "back"):
         name, yaw = _view_yaw(view, cloud.camera)
         pose = initial_pose(model, cloud, yaw, config=config)
         state = BodyState(pose.new_zeros(1, config.num_components), pose)
-        e_log: list = []
-        state, *_ = _icp(model, state, [cloud], [config.guess_level], config, table, gen, time.perf_counter(),
-                         e_log, [], feet=feet)
-        if best is None or e_log[-1] < best[0]:
-            best = (e_log[-1], name, yaw)
+        energy = _icp(model, state, one, [config.guess_level], config).energy[-1]
+        if best is None or energy < best[0]:
+            best = (energy, name, yaw)
     log.info("guessed view %s (energy %.3g)", best[1], best[0])
     return best[1], best[2]
 
@@ -537,33 +568,29 @@ def _fit_shape(frames, camera, views, model, config, initial_shape, progress) ->
               for k, (f, c) in enumerate(zip(frames, cams))]
     clouds = [replace(c, points=c.points.to(model.template)) for c in clouds]  # model's device and dtype
     table = vertex_face_table(model.faces, model.num_vertices)
-    gen = torch.Generator().manual_seed(config.seed)
-    feet = foot_vertices(model)
-    named = [(_guess_view(model, c, config, table, gen, feet) if v is None else _view_yaw(v, c.camera))
+    problem = IcpProblem(clouds, table, torch.Generator().manual_seed(config.seed), foot_vertices(model))
+    named = [(_guess_view(model, c, config, problem) if v is None else _view_yaw(v, c.camera))
              for v, c in zip(views, clouds)]
     shape0 = model.template.new_zeros(1, config.num_components)
     if initial_shape is not None:
         shape0 = initial_shape.reshape(1, -1)[:, :config.num_components].to(shape0).clone()
     pose0 = torch.cat([initial_pose(model, c, yaw, shape0, config) for c, (_, yaw) in zip(clouds, named)])
-    state = BodyState(shape0, pose0)
-    e_log: list[float] = []
-    t_log: list[float] = []
     bar = _Progress(sum(lv.rounds for lv in config.levels), progress)
     try:
-        state, converged, its, rounds = _icp(model, state, clouds, config.levels, config, table, gen, t0,
-                                             e_log, t_log, bar, feet)
+        run = _icp(model, BodyState(shape0, pose0), problem, config.levels, config, t0, bar)
     finally:
         bar.close()
+    state = run.state
     res = _residuals(model, state, clouds, table, config)
     allr = torch.cat(res).double() * 1000
-    result = FitResult(state.shape[0].detach(), state.poses.detach(), named, e_log, t_log, res,
+    result = FitResult(state.shape[0].detach(), state.poses.detach(), named, run.energy, run.time_s, res,
                        float(allr.mean()), float(allr.median()), float(allr.quantile(0.97)),
-                       float((allr <= 1000 * config.explained_distance).double().mean()), converged,
-                       time.perf_counter() - t0, its, rounds, clouds)
+                       float((allr <= 1000 * config.explained_distance).double().mean()), run.converged,
+                       time.perf_counter() - t0, run.iterations, run.rounds, clouds)
     result.plausible, result.problem = _verdict(result, config)
     log.info("shape fit: %d rounds, %d iterations, %.2f s, residual mean %.1f mm, p97 %.1f mm%s",
-             rounds, its, result.fit_time_s, result.residual_mean_mm, result.residual_p97_mm,
-             "" if converged else " (not converged)")
+             run.rounds, run.iterations, result.fit_time_s, result.residual_mean_mm, result.residual_p97_mm,
+             "" if run.converged else " (not converged)")
     if config.check and not result.plausible:
         raise TorchtrackError(f"shape fit failed: {result.problem}; is a person in the calibration pose in view?")
     return result
