@@ -63,23 +63,10 @@ def test_task_runs_on_one_torch_thread_and_restores(tmp_path):
 
     from torchtrack.runtime import torch_threads
 
-    seen = {}
-
-    def probe(**kw):
-        seen["threads"] = torch.get_num_threads()
-        return {}
-
-    import torchtrack.scale.probe as probe_module
-
     with torch_threads(2):
-        probe_module._threads_probe = probe
-        try:
-            task = Task("th", "torchtrack.scale.probe:_threads_probe", {}, str(tmp_path / "th.json"), "th")
-            assert execute_task(task).status == "done"
-        finally:
-            del probe_module._threads_probe
+        o = execute_task(probe_tasks(tmp_path, [7])[0])
         assert torch.get_num_threads() == 2
-    assert seen["threads"] == 1
+    assert o.status == "done" and o.result["torch_threads"] == 1
 
 
 def test_duplicate_keys_are_refused(tmp_path):

@@ -39,6 +39,7 @@ def test_ray_matches_local_and_isolates_failures(local_ray, tmp_path):
     ok = [0, 2, 4]
     assert [_strip(ray_run)[i][2] for i in ok] == [_strip(local)[i][2] for i in ok]
     assert all(ray_run.outcomes[i].result["pid"] != os.getpid() for i in ok)
+    assert all(ray_run.outcomes[i].result["torch_threads"] == 1 for i in ok)
     for v in (1, 3, 5):
         assert (tmp_path / "ray" / f"probe_{v}.txt").read_text() == f"{v * v}\n"
     # re-run: the finished tasks are skipped in the driver, the failed ones run again

@@ -125,7 +125,8 @@ class RunReport:
         return {"executor": self.executor, "workers": self.workers, "wall_s": self.wall_s,
                 "startup_s": self.startup_s, **self.extra,
                 "tasks": [{"key": o.key, "input": o.label, "status": o.status, "error": o.error,
-                           "seconds": o.seconds, "worker": o.worker} for o in self.outcomes]}
+                           "seconds": o.seconds, "worker": o.worker,
+                           **({"traceback": o.traceback} if o.traceback else {})} for o in self.outcomes]}
 
 
 # ------------------------------------------------------------------------ the task function

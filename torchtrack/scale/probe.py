@@ -16,15 +16,19 @@ FUNCTION = "torchtrack.scale.probe:probe_task"
 
 def probe_task(out: str, value: int, seconds: float = 0.0, fail: bool = False, crash: bool = False,
                progress: bool = False) -> dict:
-    """Sleep ``seconds``, then write ``value`` squared into ``out``; ``fail`` raises (a bad input),
-    ``crash`` kills the worker process (as an out-of-memory kill would)."""
+    """Sleep ``seconds``, then write ``value`` squared into ``out`` and return it with the process id
+    and the torch threads the task ran on; ``fail`` raises (a bad input), ``crash`` kills the
+    worker process (as an out-of-memory kill would)."""
     if crash:
         os._exit(3)
     if fail:
         raise TorchtrackError(f"probe input {value} is bad (asked to fail)")
+    import torch
+
     time.sleep(seconds)
     atomic_write_text(out, f"{value * value}\n")
-    return {"value": value, "square": value * value, "pid": os.getpid(), "outputs": [out]}
+    return {"value": value, "square": value * value, "pid": os.getpid(), "torch_threads": torch.get_num_threads(),
+            "outputs": [out]}
 
 
 def probe_tasks(folder: str | Path, values, seconds: float = 0.0, fail=(), crash=()) -> list[Task]:
