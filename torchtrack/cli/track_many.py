@@ -191,6 +191,8 @@ def track_task(argv: list[str], out: str, progress: bool = False) -> dict:
                 log.info("%s: not resuming (%s)", out, exc)
         if code is None:
             code = cli.run(_parse_track(argv))
+    if code == 130:  # Ctrl-C inside track (which wrote what it had): stop the batch, not just this task
+        raise KeyboardInterrupt
     if code != 0:
         raise TorchtrackError(f"track exited with code {code}: {text.getvalue().strip()}")
     s = json.loads((Path(out) / "summary.json").read_text())
