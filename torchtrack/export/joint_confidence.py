@@ -85,7 +85,7 @@ def vertex_categories(depth: torch.Tensor, camera, vertices: torch.Tensor, norma
     if depth.ndim == 2:
         depth, vertices = depth[None], vertices[None]
         normals = None if normals is None else normals[None]
-    vertices = vertices.double()
+    vertices = vertices.float()
     if normals is None:
         normals = kin.vertex_normals(vertices, faces.to(vertices.device))
     cam_pos = camera.position.to(vertices)
@@ -106,19 +106,30 @@ def vertex_categories(depth: torch.Tensor, camera, vertices: torch.Tensor, norma
     return torch.where(inside, cat, CATEGORIES.index("outside"))
 
 
+_REGIONS: dict = {}
+
+
 def region_weights(model) -> torch.Tensor:
-    """(P, J, 2): each joint's skin weights (its own region) and its parent's (the bone that places it)."""
-    W = model.dense_weights.double()
-    parents = torch.tensor([max(p, 0) for p in sk.JOINT_PARENTS])
-    return torch.stack([W, W[:, parents]], -1)
+    """(P, J, 2): each joint's skin weights (its own region) and its parent's (the bone that
+    places it), cached per model."""
+    key = (id(model), model.model_checksum, str(model.dense_weights.device))
+    if key not in _REGIONS:
+        if len(_REGIONS) > 4:
+            _REGIONS.clear()
+        W = model.dense_weights.float()
+        parents = torch.tensor([max(p, 0) for p in sk.JOINT_PARENTS])
+        _REGIONS[key] = torch.stack([W, W[:, parents]], -1).contiguous()
+    return _REGIONS[key]
 
 
 def region_fractions(categories: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     """Weighted category fractions (B, J, 2, C) of categories (B, P) over regions (P, J, 2)
     (rows of each region sum to 1)."""
+    B, P = categories.shape
     onehot = torch.nn.functional.one_hot(categories, len(CATEGORIES)).to(weights)  # (B, P, C)
-    num = torch.einsum("bpc,pjr->bjrc", onehot, weights)
-    return num / weights.sum(0).clamp_min(1e-12)[None, :, :, None]
+    num = (onehot.transpose(1, 2) @ weights.reshape(P, -1)).reshape(B, len(CATEGORIES), *weights.shape[1:])
+    num = num.permute(0, 2, 3, 1).double()  # (B, J, 2, C)
+    return num / weights.sum(0).double().clamp_min(1e-12)[None, :, :, None]
 
 
 def feature_matrix(fractions: torch.Tensor, frame_confidence: torch.Tensor) -> torch.Tensor:
