@@ -114,7 +114,9 @@ def database_task(actor: str, out: str, size: int, seed: int, device: str, frame
 
     from ..body import Actor
     from ..track.database import PoseDatabase
+    from ..track.index import set_threads
 
+    set_threads(torch.get_num_threads())  # the task's threads (execute_task sets torch's): the HNSW build
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise TorchtrackError(f"--device {device}: CUDA is not available on this worker")
     body_model = _load_model(model)
