@@ -95,6 +95,11 @@ def main() -> None:
     ap.add_argument("--difficulties", default=None, help="(default: the quick benchmark's D1-D4)")
     ap.add_argument("--json", default=None, help="JSON path (default bench/scale.json)")
     args = ap.parse_args()
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        print("bench_scale: Ray is not installed (pip install 'torchtrack[ray]'); nothing measured")
+        return
     extra = [*(["--seconds", args.seconds] if args.seconds else []),
              *(["--difficulties", args.difficulties] if args.difficulties else [])]
     results: dict = {"startup": ray_startup(max(args.workers)), "runs": []}
