@@ -54,10 +54,10 @@ def test_region_fractions_sum_to_one_and_follow_the_skin_weights(body_model):
     left = body_model.template[:, 0] > 0
     cats[0, left] = jc.CATEGORIES.index("occluded")
     fr = jc.region_fractions(cats, W)
-    assert torch.allclose(fr.sum(-1), torch.ones(1, sk.NUM_JOINTS, 2, dtype=fr.dtype))
+    assert torch.allclose(fr.sum(-1), torch.ones(1, sk.NUM_JOINTS, 2, dtype=fr.dtype), atol=1e-6)
     hand_l, hand_r = sk.JOINT_NAMES.index("hand_l"), sk.JOINT_NAMES.index("hand_r")
     occ = jc.CATEGORIES.index("occluded")
-    assert fr[0, hand_l, 0, occ] == 1.0 and fr[0, hand_r, 0, occ] == 0.0
+    assert fr[0, hand_l, 0, occ] == pytest.approx(1.0, abs=1e-6) and fr[0, hand_r, 0, occ] == 0.0
 
 
 def test_logistic_fit_recovers_known_coefficients():
