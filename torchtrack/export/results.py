@@ -61,8 +61,8 @@ class ChunkSmoother:
             self.last_time = time
             if bool(ok[t]):
                 out[t] = self.smoother(q[t], str(a["source"][t]), dt)
-            else:
-                self.smoother(q[t], "lost", dt)
+            else:  # no pose (a bad frame before the first tracked one): the next one starts afresh
+                self.smoother.filter.reset()
         a = dict(a)
         if bool(ok.any()):
             rest = self.actor.rest_vertices
