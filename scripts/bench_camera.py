@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from torchtrack import bench_report  # noqa: E402
 from torchtrack.evaluate.benchmark import CAMERA_VIEWS, BenchmarkConfig, run_benchmark  # noqa: E402
-from torchtrack.track.baseline import tracker_builder  # noqa: E402
+from torchtrack.track.builders import tracker_builder  # noqa: E402
 from torchtrack.track.tracker import TrackerConfig  # noqa: E402
 
 

@@ -44,7 +44,7 @@ from torchtrack.evaluate import benchmark as bm  # noqa: E402
 from torchtrack.export import gltf  # noqa: E402
 from torchtrack.export import joint_confidence as jc  # noqa: E402
 from torchtrack.export.smoothing import SMOOTHING_PRESETS, rest_lag_s, smooth_sequence  # noqa: E402
-from torchtrack.track.baseline import tracker_builder  # noqa: E402
+from torchtrack.track.builders import tracker_builder  # noqa: E402
 from torchtrack.track.tracker import TrackerConfig  # noqa: E402
 
 BANDS = ((0.0, 0.2), (0.2, 0.5), (0.5, 0.8), (0.8, 0.9), (0.9, 1.01))

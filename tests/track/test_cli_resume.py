@@ -232,9 +232,9 @@ def test_sigkill_leaves_complete_chunks_and_resume_completes(inputs, clean_run, 
 def test_checkpoint_knows_every_field_of_the_tracker_state():
     """A tracker that grows new per-stream state must teach torchtrack.track.checkpoint about it."""
     from torchtrack.track import checkpoint
-    from torchtrack.track.tracker import _Stream
+    from torchtrack.track.tracker import StreamState
 
-    names = {f.name for f in dataclasses.fields(_Stream)}
+    names = {f.name for f in dataclasses.fields(StreamState)}
     assert names == set(checkpoint.CONSTANT_FIELDS + checkpoint.TRANSIENT_FIELDS + checkpoint.SAVED_FIELDS)
 
 

@@ -145,7 +145,7 @@ def test_database_of_another_actor_is_refused(body_model, small_db, camera):
 
 def test_benchmark_factory_builds_a_working_tracker(body_model, m1, camera, clip):
     from torchtrack.synth.motions import generate_motion
-    from torchtrack.track.baseline import tracker_builder
+    from torchtrack.track.builders import tracker_builder
 
     motions = {"D1": generate_motion("D1", 1.0, 11, model=body_model)}
     info = SimpleNamespace(actor_name="M1", actor=m1, camera=camera, model=body_model,

@@ -98,11 +98,11 @@ _CHUNK = 16  # frames rendered (and noised with one generator) at a time; part o
 TRACKERS: dict[str, str] = {
     "oracle": "torchtrack.evaluate.reference_trackers:oracle_builder",
     "trivial": "torchtrack.evaluate.reference_trackers:trivial_builder",
-    "ours": "torchtrack.track.baseline:personalised_builder",
-    "ours-fit": "torchtrack.track.baseline:fitted_builder",
-    "baak": "torchtrack.track.baseline:baseline_builder",
-    "local-only": "torchtrack.track.baseline:local_only_builder",
-    "db-only": "torchtrack.track.baseline:db_only_builder",
+    "ours": "torchtrack.track.builders:personalised_builder",
+    "ours-fit": "torchtrack.track.builders:fitted_builder",
+    "baak": "torchtrack.track.builders:baseline_builder",
+    "local-only": "torchtrack.track.builders:local_only_builder",
+    "db-only": "torchtrack.track.builders:db_only_builder",
 }
 
 

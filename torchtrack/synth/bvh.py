@@ -385,22 +385,3 @@ def write_bvh(path: str | os.PathLike, model, poses: torch.Tensor, fps: float = 
     text = bvh_text(rest.double().cpu().numpy(), positions.double().cpu().numpy(),
                     rotations.double().cpu().numpy(), fps, order)
     return atomic_write_text(path, text)
-
-
-def import_bvh(*args, **kwargs):
-    """Retarget a BVH file onto the 31 DoF: see :func:`torchtrack.synth.retarget.import_bvh`."""
-    from .retarget import import_bvh as _import
-
-    return _import(*args, **kwargs)
-
-
-def load_bvh(path: str | os.PathLike, model=None, rest_vertices: torch.Tensor | None = None, **kwargs):
-    """The retargeted :class:`~torchtrack.synth.motions.Motion` (T frames, 30 fps by default) of a BVH file.
-
-    ``model`` defaults to the packaged body model; keywords go to :func:`import_bvh`.
-    """
-    from .motions import _default_model
-    from .retarget import import_bvh as _import
-
-    return _import(path, model if model is not None else _default_model(), rest_vertices, **kwargs).motion
-

@@ -1,7 +1,7 @@
 """Procedural motion library: 31-DoF pose sequences for the benchmark's four difficulty classes.
 
 A motion is built from *primitives* (see :mod:`torchtrack.synth.primitives`, where
-every motion is documented): each writes keyframes into a :class:`KeyTrack`, the
+every motion is documented): each writes keyframes into a :class:`~.keytrack.KeyTrack`, the
 keyframes of a whole sequence are interpolated with a shape-preserving cubic
 (PCHIP: C1, never overshoots its keyframes, so every frame stays within the
 keyframes' range and hence within :func:`skeleton.dof_limits`), and the result
@@ -26,24 +26,21 @@ from __future__ import annotations
 
 import functools
 import logging
-import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.interpolate import PchipInterpolator
 
 from ..body import skeleton as sk
 from ..errors import DataFileError, TorchtrackError
 from ..io_utils import load_npz_checked, save_npz_checked
+from .keytrack import CHANNELS, EXTRA_CHANNELS, KeyTrack  # noqa: F401  (re-exported: the motion API)
+from .primitives import CLASS_DESCRIPTIONS, CLASS_PRIMITIVES, build_keytrack
 
 log = logging.getLogger(__name__)
 
-EXTRA_CHANNELS = ("lift", "anchor_l", "anchor_r")
-CHANNELS: tuple[str, ...] = sk.DOF_NAMES + EXTRA_CHANNELS
-_TRANSLATIONS = {"root_tx", "root_ty", "root_tz"}
 FOOT_JOINTS = ("foot_l", "ball_l", "foot_r", "ball_r")
 MOTION_FORMAT_VERSION = 1
 
@@ -110,95 +107,6 @@ class Motion:
         return cls(torch.from_numpy(a["poses"].copy()), float(a["fps"]), tuple(str(s) for s in a["labels"]),
                    torch.from_numpy(a["lift"].copy()), str(a["difficulty"]), None if seed < 0 else seed,
                    str(a["name"]))
-
-
-# ---------------------------------------------------------------------------- keyframes
-class KeyTrack:
-    """Keyframes under construction: times (K,), channel values (K, C), labels (K,).
-
-    Angles are given in **degrees** to :meth:`key` (readability of the motion
-    scripts), translations and ``lift`` in metres, anchors in 0..1. ``root_yaw`` is
-    relative to :attr:`base_yaw`, which :meth:`settle_yaw` advances after full turns.
-    Every value is clipped into the DoF limits (with a small margin).
-    """
-
-    def __init__(self, neutral: np.ndarray, margin_deg: float = 0.5):
-        lo, hi = (t.double().numpy() for t in sk.dof_limits())
-        m = math.radians(margin_deg)
-        self.lo = np.concatenate([lo + m, [0.0, 0.0, 0.0]])
-        self.hi = np.concatenate([hi - m, [np.inf, 1.0, 1.0]])
-        self.neutral = np.clip(neutral.astype(np.float64), self.lo, self.hi)
-        self.times: list[float] = [0.0]
-        self.values: list[np.ndarray] = [self.neutral.copy()]
-        self.labels: list[str] = ["neutral"]
-        self.base_yaw = 0.0
-
-    @property
-    def now(self) -> float:
-        return self.times[-1]
-
-    @property
-    def last(self) -> np.ndarray:
-        return self.values[-1]
-
-    def _set(self, values: np.ndarray, changes: dict[str, float]) -> np.ndarray:
-        for name, v in changes.items():
-            k = CHANNELS.index(name)
-            if name == "root_yaw":
-                v = self.base_yaw + math.radians(v)
-            elif k < sk.NUM_DOF and name not in _TRANSLATIONS:
-                v = math.radians(v)
-            values[k] = v
-        return np.clip(values, self.lo, self.hi)
-
-    def key(self, dt: float, label: str, **changes: float) -> None:
-        """Append a keyframe ``dt`` seconds after the last one: the last values with ``changes``."""
-        if dt <= 0:
-            raise ValueError(f"keyframe spacing must be positive, got {dt}")
-        self.times.append(self.now + dt)
-        self.values.append(self._set(self.last.copy(), changes))
-        self.labels.append(label)
-
-    def home(self, dt: float, label: str, **changes: float) -> None:
-        """Append a keyframe of the neutral pose (at the current base yaw) with ``changes``."""
-        values = self.neutral.copy()
-        values[sk.dof_index("root_yaw")] = self.base_yaw
-        self.times.append(self.now + dt)
-        self.values.append(self._set(values, changes))
-        self.labels.append(label)
-
-    def hold(self, dt: float, label: str) -> None:
-        self.key(dt, label)
-
-    def neutral_value(self, name: str) -> float:
-        """The neutral pose's value of a channel, in the units :meth:`key` takes."""
-        v = float(self.neutral[CHANNELS.index(name)])
-        k = CHANNELS.index(name)
-        return math.degrees(v) if k < sk.NUM_DOF and name not in _TRANSLATIONS else v
-
-    def current(self, name: str) -> float:
-        """The last keyframe's value of a channel, in the units :meth:`key` takes."""
-        v = float(self.last[CHANNELS.index(name)])
-        if name == "root_yaw":
-            return math.degrees(v - self.base_yaw)
-        k = CHANNELS.index(name)
-        return math.degrees(v) if k < sk.NUM_DOF and name not in _TRANSLATIONS else v
-
-    def settle_yaw(self) -> None:
-        """After a primitive that turned by whole revolutions: make its end yaw the new base."""
-        yaw = float(self.last[sk.dof_index("root_yaw")])
-        self.base_yaw = 2 * math.pi * round(yaw / (2 * math.pi))
-
-    def sample(self, fps: float, num_frames: int) -> tuple[np.ndarray, tuple[str, ...]]:
-        """Channel values (T, C) at t = k / fps by PCHIP, and the label of each frame's key interval."""
-        times = np.asarray(self.times)
-        values = np.stack(self.values)
-        t = np.arange(num_frames) / fps
-        if t[-1] > times[-1] + 1e-9:
-            raise ValueError(f"keyframes end at {times[-1]:.2f} s, {num_frames} frames need {t[-1]:.2f} s")
-        channels = PchipInterpolator(times, values, axis=0)(t)
-        k = np.clip(np.searchsorted(times, t, side="left"), 0, len(times) - 1)
-        return channels, tuple(self.labels[i] for i in k)
 
 
 # ---------------------------------------------------------------------------- grounding
@@ -277,7 +185,8 @@ def anchor_feet(model, rest_vertices: torch.Tensor, poses: torch.Tensor, anchors
 
 # ---------------------------------------------------------------------------- generation
 @functools.lru_cache(maxsize=1)
-def _default_model():
+def default_model():
+    """The packaged body model, loaded once (what motions are grounded with by default)."""
     from ..body import BodyModel
     return BodyModel.load()
 
@@ -292,7 +201,6 @@ class MotionClass:
 
 
 def _classes() -> dict[str, MotionClass]:
-    from .primitives import CLASS_DESCRIPTIONS, CLASS_PRIMITIVES
     return {d: MotionClass(d, CLASS_DESCRIPTIONS[d], tuple(p)) for d, p in CLASS_PRIMITIVES.items()}
 
 
@@ -309,8 +217,6 @@ def generate_motion(difficulty: str, seconds: float, seed: int, fps: float = 30.
     re-grounds the result for another body. Returns :class:`Motion` with poses (T, 31),
     T = round(seconds * fps).
     """
-    from .primitives import build_keytrack
-
     if difficulty not in MOTION_CLASSES:
         raise TorchtrackError(f"unknown difficulty {difficulty!r}; choose one of {', '.join(MOTION_CLASSES)}")
     if not seconds > 0 or not fps > 0:
@@ -324,7 +230,7 @@ def generate_motion(difficulty: str, seconds: float, seed: int, fps: float = 30.
                                   f"got {', '.join(sorted(unknown)) or 'none'}")
     track = build_keytrack(difficulty, T / fps, rng, primitives)
     channels, labels = track.sample(fps, T)
-    model = _default_model() if model is None else model
+    model = default_model() if model is None else model
     rest = model.template if rest_vertices is None else rest_vertices
     ch = torch.as_tensor(channels, dtype=torch.float32)
     poses, lift, anchors = ch[:, :sk.NUM_DOF], ch[:, sk.NUM_DOF], ch[:, sk.NUM_DOF + 1:]

@@ -2,7 +2,7 @@
 
 Every primitive starts and ends in the neutral stance (standing, arms relaxed at the
 sides, facing the camera, or turned by whole revolutions) and writes keyframes into a
-:class:`~torchtrack.synth.motions.KeyTrack` (angles in degrees there). Randomness
+:class:`~torchtrack.synth.keytrack.KeyTrack` (angles in degrees there). Randomness
 (amplitudes, durations, sides, repetitions) comes from one seeded generator.
 
 =====  ===================  ================================================================
@@ -38,7 +38,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..body import skeleton as sk
-from .motions import CHANNELS, KeyTrack
+from .keytrack import CHANNELS, KeyTrack
 
 CLASS_DESCRIPTIONS = {
     "D1": "easy: standing, slow arm raises, bending",

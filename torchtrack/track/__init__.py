@@ -17,7 +17,9 @@ __all__ = ["DB_FORMAT_VERSION", "PoseDatabase", "PoseLookup", "PoseSet", "candid
 
 # The tracker (issue 7): appended by the tracker's author.
 from .baseline import BaselineBatchTracker, BaselineTracker  # noqa: E402
-from .tracker import BatchTracker, StageTimings, Tracker, TrackerConfig, TrackResult, create_tracker  # noqa: E402
+from .builders import create_tracker  # noqa: E402
+from .tracker_core import BatchTracker, Tracker  # noqa: E402
+from .tracker_records import StageTimings, TrackerConfig, TrackResult  # noqa: E402
 
 __all__ += ["BaselineBatchTracker", "BaselineTracker", "BatchTracker", "StageTimings", "Tracker", "TrackerConfig",
             "TrackResult", "create_tracker"]

@@ -8,7 +8,7 @@ bit for bit as the original would have: every tensor is stored with its dtype, t
 generator's state is kept, floats go through JSON exactly (``repr`` round-trips float64)
 and the scene gate is rebuilt from its camera and planes (a pure function of them).
 
-What is stored, per stream (the fields of the tracker's ``_Stream``):
+What is stored, per stream (the fields of the tracker's ``StreamState``):
 
 * saved: the camera pose in use and the extrinsics, the world <-> model space map, the
   random generator, the scene gate's planes and camera, the last bounding box, pose,

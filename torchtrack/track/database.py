@@ -183,7 +183,7 @@ def source_counts(source: torch.Tensor) -> dict[str, int]:
 
 def bvh_poses(paths: Sequence[str | os.PathLike], model) -> PoseSet:
     """Poses of BVH files, retargeted onto the mean body by the synth BVH importer (30 fps)."""
-    from ..synth.bvh import load_bvh
+    from ..synth.retarget import load_bvh
 
     motions = [load_bvh(p, model=model) for p in paths]
     if not motions:

@@ -76,6 +76,7 @@ __all__ = [
     "gn_start",
     "in_view_mask",
     "make_pairs",
+    "merge_states",
     "nearest_rows",
     "normal_equations_batched",
     "pair_energy",
@@ -470,6 +471,21 @@ def cat_states(states: Sequence[GNState]) -> GNState:
     posed = Posed(*(None if xs[0] is None else torch.cat(xs) for xs in zip(*(s.posed for s in states))))
     return GNState(torch.cat([s.poses for s in states]), posed, torch.cat([s.mu for s in states]),
                    torch.cat([s.ref for s in states]), torch.cat([s.energy for s in states]))
+
+
+def merge_states(state: GNState, extra: GNState, rows: torch.Tensor, keep_jacobian: bool = False) -> GNState:
+    """``state`` with rows ``rows`` replaced by ``extra``. Rows that are not replaced keep their
+    Jacobians only with ``keep_jacobian`` (then ``extra`` must carry them too)."""
+    def put(a, b):
+        out = a.clone()
+        out[rows] = b
+        return out
+
+    posed = Posed(*(None if a is None or b is None else put(a, b) for a, b in zip(state.posed, extra.posed)))
+    if not keep_jacobian:
+        posed = posed._replace(jacobian=None)
+    return GNState(put(state.poses, extra.poses), posed, put(state.mu, extra.mu),
+                   put(state.ref, extra.ref), put(state.energy, extra.energy))
 
 
 def gn_start(model, template: BodyTemplate, poses: torch.Tensor, cfg: LocalOptConfig = LocalOptConfig(),

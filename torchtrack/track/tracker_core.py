@@ -51,7 +51,6 @@ from __future__ import annotations
 
 import logging
 import math
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
@@ -69,24 +68,18 @@ from . import local_opt as lo
 from .features import camera_yaw, effector_joint_points, side_swap_permutations
 from .geodesic import label_by_reference
 from .smoothing import OneEuroFilter, constant_velocity, unwrap_yaw
-from .tracker_records import MODES, STAGES, StageTimings, TrackerConfig, TrackResult
+from .tracker_records import (MODES, Candidate, LocalResult, Selection, StageClock, StageTimings, TrackerConfig,
+                              TrackResult)
 
 log = logging.getLogger(__name__)
 
-__all__ = [
-    "MODES",
-    "TRACKER_KINDS",
-    "BatchTracker",
-    "StageTimings",
-    "TrackResult",
-    "Tracker",
-    "TrackerConfig",
-    "create_tracker",
-]
+__all__ = ["MODES", "BatchTracker", "StageTimings", "StreamState", "TrackResult", "Tracker", "TrackerConfig"]
+
 
 @dataclass
-class _Stream:
-    """Tracking state of one stream (small, fixed size: memory stays flat)."""
+class StreamState:
+    """Tracking state of one stream (small, fixed size: memory stays flat). Subclasses of the
+    tracker change it through the methods below."""
 
     actor: Actor
     database: object | None
@@ -110,6 +103,28 @@ class _Stream:
     since_lookup: int = 0
     intrinsics: PinholeCamera | None = None  # the camera as given
     camera_pose: CameraPose | None = None  # None until estimated from the depth
+
+    def forget_track(self) -> None:
+        """No track any more: the next frame with somebody re-initialises."""
+        self.pose, self.before, self.bad, self.score_level = None, None, 0, None
+
+    def set_camera_pose(self, pose: CameraPose) -> None:
+        """A new camera pose, so a new world frame: everything that lives in the old one goes."""
+        self.camera_pose, self.camera = pose, pose.apply(self.intrinsics)
+        self.gate, self.bbox, self.centre = None, None, None
+        self.forget_track()
+        self.held = None  # a held result lives in the old world frame
+        self.filter.reset()
+
+    def set_space(self, space: lo.SpaceMap, calibrated: bool) -> None:
+        """Work in the model space ``space`` from now on (``calibrated``: its scale is measured)."""
+        self.space, self.calibrated = space, calibrated
+
+    def retrack_frame(self) -> None:
+        """Undo the last frame's result so that the same frame is tracked again from scratch."""
+        self.pose, self.before, self.held, self.bad = None, None, None, 0
+        self.frame -= 1
+        self.filter.reset()
 
 
 class BatchTracker:
@@ -140,7 +155,7 @@ class BatchTracker:
     def _model_actor(self, actor: Actor) -> Actor:
         return actor
 
-    def _new_stream(self, actor: Actor, database, camera: PinholeCamera) -> _Stream:
+    def _new_stream(self, actor: Actor, database, camera: PinholeCamera) -> StreamState:
         body = self._model_actor(actor)
         if camera is None:
             raise TorchtrackError("the tracker needs a camera (intrinsics; extrinsics are estimated from the "
@@ -151,7 +166,7 @@ class BatchTracker:
         gen = torch.Generator().manual_seed(int(self.config.seed))
         dt = self.model.template.dtype
         pose = camera_pose_of(camera) if camera.has_extrinsics else None
-        return _Stream(body, database, camera, lo.body_template(self.model, rest, self.ids), rest,
+        return StreamState(body, database, camera, lo.body_template(self.model, rest, self.ids), rest,
                        lo.SpaceMap.identity(dt), gen, filter=OneEuroFilter(self.config.smoothing),
                        intrinsics=camera, camera_pose=pose)
 
@@ -196,31 +211,23 @@ class BatchTracker:
         and get None)."""
         cfg, B = self.config, self.num_streams
         run = list(range(B)) if only is None else sorted(only)
-        t = {k: 0.0 for k in STAGES}
-        t_start = time.perf_counter()
-        clock = [t_start]
-
-        def lap(stage: str) -> None:
-            now = time.perf_counter()
-            t[stage] += (now - clock[0]) * 1e3
-            clock[0] = now
-
+        clock = StageClock()
         obs: list[lo.Observation | None] = [None] * B
         crops: list = [None] * B
         for b in run:
             obs[b], crops[b] = self._segment(self.streams[b], torch.as_tensor(depths[b]))
-        lap("segment")
+        clock.lap("segment")
         active = [b for b in run if obs[b] is not None]
         local = self._local(active, obs)
-        lap("local")
-        hyps = self._lookup(self._need_lookup(active, obs, local), obs, crops, lap) if cfg.mode != "local" else {}
+        clock.lap("local")
+        hyps = self._lookup(self._need_lookup(active, obs, local), obs, crops, clock) if cfg.mode != "local" else {}
         cands = self._fuse(active, obs, hyps, local)
-        lap("fusion")
+        clock.lap("fusion")
         final = self._refine(obs, cands, local)
-        lap("refine")
-        return self._outputs(run, obs, final, t, lap, t_start)
+        clock.lap("refine")
+        return self._outputs(run, obs, final, clock)
 
-    def _update_camera(self, s: _Stream, depth: torch.Tensor) -> None:
+    def _update_camera(self, s: StreamState, depth: torch.Tensor) -> None:
         """The camera pose from the depth when none is known, checked every ``camera_check_every``
         frames for a bumped camera (:func:`torchtrack.sensor.camera_pose.refresh_camera_pose`)."""
         c = self.config
@@ -233,17 +240,14 @@ class BatchTracker:
                 log.info("camera pose changed (%s): %s", new.note, new.to_dict())
             self._set_camera(s, new)
 
-    def _set_camera(self, s: _Stream, pose: CameraPose) -> None:
-        s.camera_pose, s.camera = pose, pose.apply(s.intrinsics)
-        s.gate, s.bbox, s.centre, s.pose, s.before, s.bad, s.score_level = None, None, None, None, None, 0, None
-        s.held = None  # a held result lives in the old world frame
-        s.filter.reset()
+    def _set_camera(self, s: StreamState, pose: CameraPose) -> None:
+        s.set_camera_pose(pose)
         self._camera_changed(s)
 
-    def _camera_changed(self, s: _Stream) -> None:
+    def _camera_changed(self, s: StreamState) -> None:
         """Hook for subclasses whose per-stream state depends on the world frame."""
 
-    def _segment(self, s: _Stream, depth: torch.Tensor):
+    def _segment(self, s: StreamState, depth: torch.Tensor):
         if tuple(depth.shape) != s.intrinsics.shape:
             raise TorchtrackError(f"depth frame is {tuple(depth.shape)} (H, W), the camera {s.intrinsics.shape}")
         self._update_camera(s, depth)
@@ -275,8 +279,7 @@ class BatchTracker:
         cfg = self.config
         if local is None or cfg.lookup_every <= 1 or cfg.lookup_ratio is None:
             return active
-        tracked, _, sc = local
-        score = dict(zip(tracked, sc.tolist()))
+        score = dict(zip(local.streams, local.scores.tolist()))
         out = []
         for b in active:
             s = self.streams[b]
@@ -288,7 +291,7 @@ class BatchTracker:
             self.streams[b].since_lookup = 0 if b in out else self.streams[b].since_lookup + 1
         return out
 
-    def _lookup(self, active, obs, crops, lap) -> dict:
+    def _lookup(self, active, obs, crops, clock: StageClock) -> dict:
         """Placed database poses per stream: {b: (k', 31)}.
 
         Each stream queries its structure-labelled extrema (with left/right swaps when a side
@@ -310,7 +313,7 @@ class BatchTracker:
                 ref = s.space.to_model(effector_joint_points(s.held.joints[None])[0])
                 rows.append(found[0][label_by_reference(found[0], ref).order])
             queries.setdefault(id(s.database), []).append((b, rows, found[1]))
-        lap("features")
+        clock.lap("features")
         out = {}
         for group in queries.values():
             db = self.streams[group[0][0]].database
@@ -329,12 +332,12 @@ class BatchTracker:
                 sel = [i for i, o in enumerate(owner) if o == b]
                 out[b] = fu.best_distinct(res.indices[sel], res.distances[sel], res.poses[sel], cfg.k).to(
                     self.model.template)
-        lap("lookup")
+        clock.lap("lookup")
         return out
 
-    def _local(self, active, obs):
-        """Local optimisation of the tracked streams from a constant-velocity prediction:
-        (streams (L,), GNState (L,) with Jacobians, ready to continue, scores (L,)) or None."""
+    def _local(self, active, obs) -> LocalResult | None:
+        """Local optimisation of the tracked streams from a constant-velocity prediction (None:
+        no stream is tracked); its GN state keeps the Jacobians, ready to continue."""
         cfg = self.config
         tracked = [b for b in active if self.streams[b].pose is not None and cfg.mode != "database"]
         if not tracked:
@@ -347,7 +350,7 @@ class BatchTracker:
         st = lo.gn_iterate(self.model, tpl, st, [obs[b] for b in tracked], cfg.local, cfg.local_iterations,
                            keep_jacobian=True)
         sc = fu.score_hypotheses(st.posed, torch.tensor(tracked), obs, cfg.fusion, self.vertex_spacing).score
-        return tracked, st, sc
+        return LocalResult(tracked, st, sc)
 
     def _standing_feet(self, b: int, points: torch.Tensor, obs: lo.Observation) -> torch.Tensor:
         """Effector points (5, 3) with the two feet replaced by those of the standing rest pose
@@ -375,8 +378,8 @@ class BatchTracker:
         q[:, :2] = obs.centroid[:2] - root[:2]
         return q
 
-    def _fuse(self, active, obs, hyps, local) -> list[tuple]:
-        """Hypotheses to refine: (stream, kind, pose (31,), local row or -1) rows.
+    def _fuse(self, active, obs, hyps, local: LocalResult | None) -> list[Candidate]:
+        """Hypotheses to refine, one :class:`Candidate` each.
 
         Database poses (and, without a track, a standing pose) are re-placed at the cloud
         and scored; with the local result they compete for the best score per stream (the
@@ -405,9 +408,9 @@ class BatchTracker:
         n_db = q.shape[0]
         rows = torch.full((n_db,), -1, dtype=torch.long)
         if local is not None:
-            tracked, ls, lsc = local
+            tracked, ls = local.streams, local.state
             lst = torch.tensor(tracked, dtype=torch.long)
-            q, sc, st = torch.cat([q, ls.poses]), torch.cat([sc, lsc]), torch.cat([st, lst])
+            q, sc, st = torch.cat([q, ls.poses]), torch.cat([sc, local.scores]), torch.cat([st, lst])
             rows = torch.cat([rows, torch.arange(len(tracked))])
             cq, cst = fu.limb_hypotheses(q[:n_db], sc[:n_db], st[:n_db], tracked, ls.poses,
                                          cfg.fusion.limb_candidates)
@@ -432,42 +435,41 @@ class BatchTracker:
                     continue
                 kind = "local" if is_local[i] else ("init" if s.pose is None else "database")
                 pose = q[i] if s.pose is None else unwrap_yaw(q[i][None], s.pose[None])[0]
-                out.append((b, kind, pose, int(rows[i])))
+                out.append(Candidate(b, kind, pose, int(rows[i])))
         return out
 
-    def _refine(self, obs, cands, local):
-        """Refine the candidate rows and keep the best per stream: (streams (F,), poses (F, 31),
-        Posed (F,), scores (F,), kinds {stream: kind})."""
+    def _refine(self, obs, cands: list[Candidate], local: LocalResult | None) -> Selection:
+        """Refine the candidates and keep the best per stream."""
         cfg = self.config
         if not cands:
-            return [], None, None, None, {}
-        st = [c[0] for c in cands]
+            return Selection([], None, None, None, {})
+        st = [c.stream for c in cands]
         tpl = lo.stack_templates([s.template for s in self.streams], st)
         o = [obs[b] for b in st]
         if cfg.mode == "database":
-            q = torch.stack([c[2] for c in cands])
+            q = torch.stack([c.pose for c in cands])
             posed = lo.pose_body(self.model, tpl, q)
         else:
-            cont = [i for i, c in enumerate(cands) if c[1] == "local"]
-            fresh = [i for i, c in enumerate(cands) if c[1] != "local"]
+            cont = [i for i, c in enumerate(cands) if c.kind == "local"]
+            fresh = [i for i, c in enumerate(cands) if c.kind != "local"]
             parts = []
             if cont:
-                parts.append(local[1].rows(torch.tensor([cands[i][3] for i in cont])))
+                parts.append(local.state.rows(torch.tensor([cands[i].local_row for i in cont])))
             if fresh:
                 tf = lo.stack_templates([self.streams[st[i]].template for i in fresh])
-                parts.append(lo.gn_start(self.model, tf, torch.stack([cands[i][2] for i in fresh]), cfg.local))
+                parts.append(lo.gn_start(self.model, tf, torch.stack([cands[i].pose for i in fresh]), cfg.local))
             state = lo.cat_states(parts) if len(parts) > 1 else parts[0]
             state = state.rows(torch.argsort(torch.tensor(cont + fresh)))  # back to the order of cands
             budget = {"init": cfg.init_iterations, "database": cfg.database_iterations, "local": cfg.refine_iterations}
-            state = self._iterate_rows(state, [budget[c[1]] for c in cands], st, o)
+            state = self._iterate_rows(state, [budget[c.kind] for c in cands], st, o)
             q, posed = state.poses, state.posed
         sc = fu.score_hypotheses(posed, torch.arange(len(cands)), o, cfg.fusion, self.vertex_spacing).score
-        is_local = torch.tensor([c[1] == "local" for c in cands])
+        is_local = torch.tensor([c.kind == "local" for c in cands])
         pick = fu.select_best(sc, torch.tensor(st), is_local, self.num_streams, cfg.fusion.switch_margin)
         keep = [int(pick[b]) for b in sorted(set(st))]
-        kinds = {cands[i][0]: cands[i][1] for i in keep}
+        kinds = {cands[i].stream: cands[i].kind for i in keep}
         ki = torch.tensor(keep)
-        return [cands[i][0] for i in keep], q[ki], posed.rows(ki), sc[ki], kinds
+        return Selection([cands[i].stream for i in keep], q[ki], posed.rows(ki), sc[ki], kinds)
 
     def _iterate_rows(self, state: lo.GNState, its: list[int], streams: list[int], o: list) -> lo.GNState:
         """Run ``its[i]`` GN iterations on row i of ``state``: all rows together while they last."""
@@ -483,11 +485,11 @@ class BatchTracker:
                 more = any(its[i] > level for i in active)
                 sub = lo.gn_iterate(self.model, tm, sub, [o[i] for i in active], self.config.local, n,
                                     keep_jacobian=more)
-                state = sub if len(active) == len(rows) else _merge_rows(state, sub, at, keep_jacobian=more)
+                state = sub if len(active) == len(rows) else lo.merge_states(state, sub, at, keep_jacobian=more)
             done = level
         return state
 
-    def _outputs(self, run, obs, final, t, lap, t_start) -> list[TrackResult | None]:
+    def _outputs(self, run, obs, final: Selection, clock: StageClock) -> list[TrackResult | None]:
         cfg, B = self.config, self.num_streams
         done, q_final, posed, scores, kinds = final
         row = {b: i for i, b in enumerate(done)}
@@ -515,9 +517,8 @@ class BatchTracker:
             score = float(scores[row[b]]) if b in row else float("nan")
             results[b] = self._result(b, obs[b], smooth[i], joints[i], None if verts is None else verts[i],
                                       kinds.get(b, "lost"), score, b in row)
-        lap("output")
-        total = (time.perf_counter() - t_start) * 1e3
-        timings = StageTimings(**{f"{k_}_ms": v_ for k_, v_ in t.items()}, total_ms=total)
+        clock.lap("output")
+        timings = clock.timings()
         return [None if r is None else replace(r, timings=timings) for r in results]
 
     def _result(self, b, ob, pose, joints_m, verts_m, source, score, tracked) -> TrackResult:
@@ -535,7 +536,7 @@ class BatchTracker:
                 lost = True  # flagged, but the local track goes on next to a lookup on every frame
             s.centre = s.space.to_world(joints_m[0])
         else:
-            s.pose, s.before, s.bad, s.score_level = None, None, 0, None
+            s.forget_track()
         conf = 0.0 if lost else float(fu.confidence_from_score(torch.tensor(score), cfg.fusion))
         if tracked or s.held is None:
             joints = s.space.to_world(joints_m)
@@ -551,21 +552,6 @@ class BatchTracker:
             s.held = res
         s.frame += 1
         return res
-
-
-def _merge_rows(state: lo.GNState, extra: lo.GNState, rows: torch.Tensor, keep_jacobian: bool = False) -> lo.GNState:
-    """``state`` with rows ``rows`` replaced by ``extra``. Rows that are not replaced keep their
-    Jacobians only with ``keep_jacobian`` (then ``extra`` must carry them too)."""
-    def put(a, b):
-        out = a.clone()
-        out[rows] = b
-        return out
-
-    posed = lo.Posed(*(None if a is None or b is None else put(a, b) for a, b in zip(state.posed, extra.posed)))
-    if not keep_jacobian:
-        posed = posed._replace(jacobian=None)
-    return lo.GNState(put(state.poses, extra.poses), posed, put(state.mu, extra.mu),
-                      put(state.ref, extra.ref), put(state.energy, extra.energy))
 
 
 def _check_database(database, actor: Actor) -> None:
@@ -609,21 +595,3 @@ class Tracker:
 
     def reset(self, actor: Actor | None = None, camera: PinholeCamera | None = None, database=None) -> None:
         self.batch.reset(0, actor=actor, camera=camera, database=database)
-
-
-TRACKER_KINDS = ("personalised", "baseline", "local_only", "db_only")
-
-
-def create_tracker(kind: str, model, actor: Actor, database, camera: PinholeCamera,
-                   config: TrackerConfig | None = None, **overrides):
-    """A tracker by name: "personalised" (full), "baseline" (Baak-style mean body, database of the
-    mean body), "local_only" (ablation c), "db_only" (ablation d). ``overrides`` replace config fields."""
-    cfg = config or TrackerConfig()
-    if kind == "baseline":
-        from .baseline import BaselineTracker
-
-        return BaselineTracker(model, actor, database, camera, replace(cfg, **overrides))
-    modes = {"personalised": "full", "local_only": "local", "db_only": "database"}
-    if kind not in modes:
-        raise TorchtrackError(f"tracker kind must be one of {TRACKER_KINDS}, got {kind!r}")
-    return Tracker(model, actor, database, camera, replace(cfg, mode=modes[kind], **overrides))

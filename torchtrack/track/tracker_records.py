@@ -1,10 +1,13 @@
 """Typed records of the tracker: its settings (:class:`TrackerConfig`), the per-stage
-timings of a step (:class:`StageTimings`) and one stream's result (:class:`TrackResult`).
-The stages are described in :mod:`.tracker`."""
+timings of a step (:class:`StageTimings`, measured by a :class:`StageClock`), what the
+stages hand on (:class:`LocalResult`, :class:`Candidate`, :class:`Selection`) and one
+stream's result (:class:`TrackResult`). The stages are described in :mod:`.tracker_core`."""
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import torch
 
@@ -13,7 +16,8 @@ from . import fusion as fu
 from . import local_opt as lo
 from .smoothing import OneEuroConfig
 
-__all__ = ["MODES", "STAGES", "StageTimings", "TrackResult", "TrackerConfig"]
+__all__ = ["MODES", "STAGES", "Candidate", "LocalResult", "Selection", "StageClock", "StageTimings", "TrackResult",
+           "TrackerConfig"]
 
 MODES = ("full", "local", "database")
 STAGES = ("segment", "features", "lookup", "local", "fusion", "refine", "output")
@@ -83,6 +87,56 @@ class StageTimings:
     refine_ms: float = 0.0
     output_ms: float = 0.0
     total_ms: float = 0.0
+
+
+class StageClock:
+    """Wall time of one step per stage: ``lap(stage)`` adds the time since the previous lap."""
+
+    def __init__(self) -> None:
+        self.start = self.last = time.perf_counter()
+        self.ms = {k: 0.0 for k in STAGES}
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.ms[stage] += (now - self.last) * 1e3
+        self.last = now
+
+    def timings(self) -> StageTimings:
+        """The stage times so far and the total since the clock started."""
+        total = (time.perf_counter() - self.start) * 1e3
+        return StageTimings(**{f"{k}_ms": v for k, v in self.ms.items()}, total_ms=total)
+
+
+class LocalResult(NamedTuple):
+    """The local optimisation of the tracked streams: streams (L,) their ids; state, their
+    :class:`~.local_opt.GNState` (L,) with Jacobians, ready to continue; scores (L,) metres."""
+
+    streams: list[int]
+    state: lo.GNState
+    scores: torch.Tensor
+
+
+class Candidate(NamedTuple):
+    """A hypothesis that the refinement continues: stream id; kind "local" (the local result),
+    "database" (a database pose) or "init" (no track: database or standing pose); pose (31,)
+    model space; local_row, its row in :class:`LocalResult` (-1 for the others)."""
+
+    stream: int
+    kind: str
+    pose: torch.Tensor
+    local_row: int
+
+
+class Selection(NamedTuple):
+    """The refined hypothesis kept per stream: streams (F,) ids; poses (F, 31); posed, the
+    :class:`~.local_opt.Posed` tracking vertices (F,); scores (F,) metres; kinds {stream: kind}.
+    Without candidates: no streams and None for the tensors."""
+
+    streams: list[int]
+    poses: torch.Tensor | None
+    posed: lo.Posed | None
+    scores: torch.Tensor | None
+    kinds: dict[int, str]
 
 
 @dataclass(frozen=True)
