@@ -28,7 +28,6 @@ Glossary: P vertices, F faces, N cloud points, n pairs, V vertices used by a fra
 
 from __future__ import annotations
 
-import inspect
 from typing import NamedTuple
 
 import numpy as np
@@ -150,15 +149,14 @@ class DepthRange(NamedTuple):
     far: float
 
     @classmethod
-    def of_segmentation(cls, segment_kwargs: dict | None = None) -> DepthRange:
-        """The range :func:`~torchtrack.sensor.segment.segment_foreground` keeps with these
-        keyword arguments (its own defaults, 0.4-4.5 m, for those not given)."""
-        from ..sensor.segment import segment_foreground
+    def of_segmentation(cls, segment=None) -> DepthRange:
+        """The range :func:`~torchtrack.sensor.segment.segment_foreground` keeps with ``segment``: a
+        :class:`~torchtrack.sensor.segment.SegmentConfig`, or a dict of its fields (its defaults,
+        0.4-4.5 m, for those not given)."""
+        from ..sensor.segment import SegmentConfig
 
-        params = inspect.signature(segment_foreground).parameters
-        kw = segment_kwargs or {}
-        return cls(float(kw.get("min_depth", params["min_depth"].default)),
-                   float(kw.get("max_depth", params["max_depth"].default)))
+        cfg = segment if isinstance(segment, SegmentConfig) else SegmentConfig(**(segment or {}))
+        return cls(float(cfg.min_depth), float(cfg.max_depth))
 
 
 def in_view(proj: Projection, camera: PinholeCamera, *, border_px: float = 0.0,

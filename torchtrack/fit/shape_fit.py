@@ -224,21 +224,22 @@ def frame_cloud(frame, camera: PinholeCamera | None, index: int = 0, segment_kwa
         if tuple(t.shape) != camera.shape:
             raise TorchtrackError(f"frame {index}: depth image is {t.shape[1]}x{t.shape[0]} (WxH) but the "
                                   f"camera is {camera.width}x{camera.height}")
-        from ..sensor.segment import segment_foreground
+        from ..sensor.segment import SegmentConfig, segment_foreground
 
         kw = dict(segment_kwargs or {})
         if not camera.has_extrinsics:  # no floor was found for this camera (fit_shape looked): assume none
             kw.setdefault("floor", None)
-        seg = segment_foreground(t.to(torch.float32), camera, **kw)
+        seg_cfg = SegmentConfig(**kw)
+        seg = segment_foreground(t.to(torch.float32), camera, seg_cfg)
         if not seg.person_found:
             raise TorchtrackError(f"frame {index}: {seg.reason}; is anybody in view?")
         floor = [p for p in seg.planes if p.name == "floor"]
         pts = world_cam.camera_to_world(seg.points.to(torch.float32))
-        cloud = FrameCloud(pts, world_cam, seg.mask.nonzero(), depth_range=DepthRange.of_segmentation(kw))
+        cloud = FrameCloud(pts, world_cam, seg.mask.nonzero(), depth_range=DepthRange.of_segmentation(seg_cfg))
         if floor:
             # the segmentation removed points within max(plane_tol, plane_tol_rel z^2) of the floor
             z = float(seg.points[:, 2].max()) if seg.points.numel() else 0.0
-            band = max(kw.get("plane_tol", 0.03), kw.get("plane_tol_rel", 0.006) * z * z)
+            band = max(seg_cfg.plane_tol, seg_cfg.plane_tol_rel * z * z)
             n, d = _plane_to_world(floor[0], world_cam)
             cloud = replace(cloud, floor_normal=n, floor_offset=d, floor_band=band)
     else:

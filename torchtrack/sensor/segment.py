@@ -31,6 +31,7 @@ pixel order of ``mask``.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, replace
 from typing import NamedTuple
 
 import numpy as np
@@ -40,7 +41,45 @@ from ..errors import TorchtrackError
 from .camera import PinholeCamera
 from .scene import Plane, floor_plane
 
-__all__ = ["Segmentation", "segment_foreground", "fit_plane_ransac", "plane_extent"]
+__all__ = ["SegmentConfig", "Segmentation", "segment_foreground", "fit_plane_ransac", "plane_extent"]
+
+
+@dataclass(frozen=True)
+class SegmentConfig:
+    """Settings of :func:`segment_foreground` (metres, degrees, pixels); the steps they belong
+    to are described in the module docstring."""
+
+    #: range gate (step 1): camera-z depths outside [min_depth, max_depth] are dropped
+    min_depth: float = 0.4
+    max_depth: float = 4.5
+    #: the floor (step 2): "auto" (the extrinsics when the camera has any, else RANSAC),
+    #: "extrinsics" (the world plane z = 0), "ransac", None (keep it) or a :class:`Plane` in
+    #: the camera frame
+    floor: str | Plane | None = "auto"
+    #: at most this many background planes (walls, step 3) are removed after the floor
+    max_background_planes: int = 2
+    #: plane inlier distance max(plane_tol, plane_tol_rel * z^2): it grows like Kinect noise
+    plane_tol: float = 0.03
+    plane_tol_rel: float = 0.006
+    #: a RANSAC floor's normal lies within this angle of "up"
+    floor_max_tilt_deg: float = 40.0
+    #: a fitted plane is accepted only if its inliers span this much in both in-plane directions
+    min_plane_extent: float = 1.0
+    #: a 4-neighbour depth step above max(depth_jump, depth_jump_rel * z^2) separates components (step 4)
+    depth_jump: float = 0.05
+    depth_jump_rel: float = 0.03
+    #: fewest pixels in range, and in the largest component, for a person
+    min_points: int = 200
+    #: the largest component must cover at least this area (square metres at its depth)
+    min_area_m2: float = 0.02
+    #: a smaller component bordering the person from the front, less than this nearer, joins it
+    merge_max_jump: float = 0.8
+    #: a smaller component within this 3D distance of the person, not behind it, joins it (0: off)
+    merge_radius: float = 0.3
+    #: planes are fitted on at most this many random pixels
+    fit_points: int = 20000
+    #: seed of the RANSAC sampling (the result is deterministic per frame and seed)
+    seed: int = 0
 
 
 class Segmentation(NamedTuple):
@@ -162,22 +201,16 @@ def _jump_free_components(z: np.ndarray, mask: np.ndarray, thr: np.ndarray) -> n
     return labels
 
 
-def segment_foreground(depth: torch.Tensor, camera: PinholeCamera, *, min_depth: float = 0.4,
-                       max_depth: float = 4.5, floor: str | Plane | None = "auto",
-                       max_background_planes: int = 2, plane_tol: float = 0.03,
-                       plane_tol_rel: float = 0.006, floor_max_tilt_deg: float = 40.0,
-                       min_plane_extent: float = 1.0, depth_jump: float = 0.05,
-                       depth_jump_rel: float = 0.03, min_points: int = 200,
-                       min_area_m2: float = 0.02, merge_max_jump: float = 0.8,
-                       merge_radius: float = 0.3,
-                       fit_points: int = 20000, seed: int = 0) -> Segmentation:
+def segment_foreground(depth: torch.Tensor, camera: PinholeCamera, config: SegmentConfig | None = None,
+                       **overrides) -> Segmentation:
     """Isolate the person in depth (H, W) metres seen by ``camera``; see the module docstring.
 
-    ``floor`` is "auto", "extrinsics", "ransac", None (keep it), or a :class:`Plane` in
-    the camera frame. Plane inlier distance is ``max(plane_tol, plane_tol_rel * z^2)``
-    (Kinect noise grows with z^2). Planes are fitted on at most ``fit_points`` random
-    pixels. Returns :class:`Segmentation`.
+    ``config`` (default :class:`SegmentConfig`) with ``overrides`` (its field names, e.g.
+    ``floor=None``) replacing fields. Returns :class:`Segmentation`.
     """
+    cfg = replace(config or _DEFAULT, **overrides) if overrides else (config or _DEFAULT)
+    min_depth, max_depth, floor, min_points = cfg.min_depth, cfg.max_depth, cfg.floor, cfg.min_points
+    plane_tol, plane_tol_rel, fit_points, seed = cfg.plane_tol, cfg.plane_tol_rel, cfg.fit_points, cfg.seed
     if depth.ndim != 2:
         raise TorchtrackError(f"segment_foreground takes one frame (H, W), got {tuple(depth.shape)}")
     camera.check_image(depth)
@@ -210,18 +243,18 @@ def segment_foreground(depth: torch.Tensor, camera: PinholeCamera, *, min_depth:
     if valid.sum() < min_points:
         return result(np.zeros((H, W), bool), f"no person: only {int(valid.sum())} pixels in range "
                                               f"[{min_depth}, {max_depth}] m")
-    fl = _floor_in_camera(floor, camera, *sample(), floor_max_tilt_deg, min_plane_extent, rng)
+    fl = _floor_in_camera(floor, camera, *sample(), cfg.floor_max_tilt_deg, cfg.min_plane_extent, rng)
     if fl is not None:
         remove(fl)
-    for _ in range(max_background_planes):
+    for _ in range(cfg.max_background_planes):
         if keep.sum() < min_points:
             break
         p, t, tri = sample()
         fit = fit_plane_ransac(p, t, rng, triplets=tri)
-        if fit is None or plane_extent(p[fit[2]], fit[0])[0] < min_plane_extent:
+        if fit is None or plane_extent(p[fit[2]], fit[0])[0] < cfg.min_plane_extent:
             break
         remove(Plane(tuple(fit[0].tolist()), fit[1], "background"))
-    thr = np.maximum(depth_jump, depth_jump_rel * z * z).astype(np.float32)
+    thr = np.maximum(cfg.depth_jump, cfg.depth_jump_rel * z * z).astype(np.float32)
     labels = _jump_free_components(z, keep, thr)
     if labels.max() == 0:
         return result(np.zeros((H, W), bool), "no person: nothing left after removing the floor "
@@ -232,13 +265,16 @@ def segment_foreground(depth: torch.Tensor, camera: PinholeCamera, *, min_depth:
     if count[best] < min_points:
         return result(np.zeros((H, W), bool), f"no person: largest component has only "
                                               f"{int(count[best])} pixels")
-    mask = _merge_occluders(labels, z, best, count, merge_max_jump)
-    if merge_radius > 0:
-        mask = _merge_nearby(labels, pts, mask, count, merge_radius)
+    mask = _merge_occluders(labels, z, best, count, cfg.merge_max_jump)
+    if cfg.merge_radius > 0:
+        mask = _merge_nearby(labels, pts, mask, count, cfg.merge_radius)
     area = float((z[mask] ** 2).sum() / (camera.fx * camera.fy))
-    if area < min_area_m2:
+    if area < cfg.min_area_m2:
         return result(np.zeros((H, W), bool), f"no person: largest component covers {area:.3f} m^2")
     return result(mask)
+
+
+_DEFAULT = SegmentConfig()
 
 
 def _merge_occluders(labels: np.ndarray, z: np.ndarray, best: int, count: np.ndarray,

@@ -51,10 +51,10 @@ import numpy as np
 import torch
 
 from ..errors import TorchtrackError
-from ..fit.correspondences import CloudIndex
+from ..fit.correspondences import CloudIndex, DepthRange, in_view
 from ..sensor.camera import PinholeCamera
+from ..sensor.segment import SegmentConfig, segment_foreground
 from .geodesic import geodesic_extrema, label_extrema
-from ..fit.correspondences import in_view
 from .local_opt import (
     Observation,
     Posed,
@@ -68,6 +68,7 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "FusionConfig",
+    "GateConfig",
     "SceneGate",
     "Scores",
     "best_distinct",
@@ -327,6 +328,20 @@ def decimate(depth: torch.Tensor, camera: PinholeCamera, width: int | None):
     return d, camera.resized(d.shape[1], d.shape[0])
 
 
+@dataclass(frozen=True)
+class GateConfig:
+    """The fast segmentation of :func:`segment_frame` while a stream has a track (pixels, metres)."""
+
+    #: fewest foreground pixels for somebody to be in view (the full segmentation's min_points too)
+    min_points: int = 150
+    #: horizontal radius (metres) around the last pelvis position that the person stays within
+    radius: float = 1.2
+    #: the last mask's bounding box, grown by this fraction of its size (+ 4 px), is searched
+    roi_margin: float = 0.25
+    #: connected specks under this many pixels are dropped
+    min_component: int = 20
+
+
 class SceneGate:
     """Per-pixel constants for the fast tracking segmentation of one camera and its scene planes.
 
@@ -351,15 +366,16 @@ class SceneGate:
         self.key = (camera.intrinsics_tuple(), tuple(camera.T_cam_from_world.flatten().tolist()), planes)
 
     def mask(self, z: np.ndarray, centre: np.ndarray, radius: float, roi: tuple[int, int, int, int],
-             kw: dict) -> np.ndarray:
-        """Foreground (H, W) bool inside roi (r0, r1, c0, c1): in range, in front of every plane,
-        within ``radius`` (horizontal) of the world point centre (3,)."""
+             segment: SegmentConfig) -> np.ndarray:
+        """Foreground (H, W) bool inside roi (r0, r1, c0, c1): in the range of ``segment``, in front
+        of every plane (by its plane tolerances), within ``radius`` (horizontal) of the world point
+        centre (3,)."""
         r0, r1, c0, c1 = roi
         win = np.s_[r0:r1, c0:c1]
         zs = z[win]
         with np.errstate(invalid="ignore"):
-            keep = (zs >= kw.get("min_depth", 0.4)) & (zs <= kw.get("max_depth", 4.5))
-        tol = np.maximum(np.float32(kw.get("plane_tol", 0.03)), np.float32(kw.get("plane_tol_rel", 0.006)) * zs * zs)
+            keep = (zs >= segment.min_depth) & (zs <= segment.max_depth)
+        tol = np.maximum(np.float32(segment.plane_tol), np.float32(segment.plane_tol_rel) * zs * zs)
         for a, d in zip(self.plane_a, self.plane_d):
             keep &= zs * a[win] - d >= tol
         wx = zs * self.qx[win] + (self.c[0] - centre[0])
@@ -386,31 +402,27 @@ def mask_bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
 
 
 def segment_frame(depth: torch.Tensor, camera: PinholeCamera, gate: SceneGate | None, centre: torch.Tensor | None,
-                  bbox, *, min_points: int = 150, gate_radius: float = 1.2, roi_margin: float = 0.25,
-                  min_component: int = 20, segment_kwargs: dict | None = None
+                  bbox, config: GateConfig = GateConfig(), segment: SegmentConfig = SegmentConfig()
                   ) -> tuple[np.ndarray | None, tuple, str]:
     """Foreground mask (H, W) bool of depth (H, W) metres, or None; the scene planes; a reason.
 
-    Without a ``gate`` or a ``centre`` (no track): full :func:`segment_foreground`, which also
-    finds the planes. Else the fast :class:`SceneGate` around the world point ``centre`` (3,),
-    searched inside the previous mask's ``bbox`` (r0, r1, c0, c1) grown by ``roi_margin``, then
-    connected specks under ``min_component`` pixels removed; ``segment_kwargs`` go to
-    :func:`segment_foreground` (its range and plane tolerances are honoured by the gate).
+    Without a ``gate`` or a ``centre`` (no track): full :func:`segment_foreground` with
+    ``segment`` (and the gate's min_points), which also finds the planes. Else the fast
+    :class:`SceneGate` around the world point ``centre`` (3,), searched inside the previous
+    mask's ``bbox`` (r0, r1, c0, c1) grown by ``config.roi_margin``, then connected specks
+    removed (``segment``'s range and plane tolerances are honoured by the gate).
     """
-    from ..sensor.segment import segment_foreground
-
-    kw = segment_kwargs or {}
     if gate is None or centre is None:
-        seg = segment_foreground(depth, camera, min_points=min_points, **kw)
+        seg = segment_foreground(depth, camera, segment, min_points=config.min_points)
         planes = tuple(seg.planes)
         if not seg.person_found:
             return None, planes, seg.reason
         return seg.mask.cpu().numpy(), planes, ""
     z = depth.detach().cpu().float().numpy()
-    roi = _roi(bbox, z.shape, roi_margin)
-    mask = gate.mask(z, centre.detach().cpu().numpy(), gate_radius, roi, kw)
-    mask = _drop_specks(mask, min_component)
-    if int(mask.sum()) < min_points:
+    roi = _roi(bbox, z.shape, config.roi_margin)
+    mask = gate.mask(z, centre.detach().cpu().numpy(), config.radius, roi, segment)
+    mask = _drop_specks(mask, config.min_component)
+    if int(mask.sum()) < config.min_points:
         return None, gate.planes, f"no person: {int(mask.sum())} foreground pixels near the last position"
     return mask, gate.planes, ""
 
@@ -440,13 +452,11 @@ def _drop_specks(mask: np.ndarray, min_size: int) -> np.ndarray:
 
 def build_observation(depth: torch.Tensor, camera: PinholeCamera, mask: np.ndarray, space: SpaceMap,
                       generator: torch.Generator, max_points: int = 2500,
-                      segment_kwargs: dict | None = None) -> tuple[Observation, torch.Tensor]:
+                      segment: SegmentConfig = SegmentConfig()) -> tuple[Observation, torch.Tensor]:
     """Observation (model space) of depth (H, W) segmented by mask (H, W), with at most
     ``max_points`` cloud points (an even spread in pixel order) in its k-d tree; and all
     foreground points (N, 3) in model space, in the mask's row-major pixel order. The depth range
-    the segmentation kept (``segment_kwargs``' min/max_depth) marks what the camera observes."""
-    from ..fit.correspondences import DepthRange
-
+    the segmentation kept (``segment``'s min/max_depth) marks what the camera observes."""
     z = depth.detach().cpu().float()
     flat = torch.from_numpy(np.flatnonzero(mask))
     rays = torch.from_numpy(_rays(camera))
@@ -457,7 +467,7 @@ def build_observation(depth: torch.Tensor, camera: PinholeCamera, mask: np.ndarr
     seg_depth = torch.where(torch.from_numpy(mask), z, torch.zeros_like(z))
     index = CloudIndex(sub)
     obs = Observation(sub, index, pts.mean(0), seg_depth, camera, space, space.to_model(camera.position.float()),
-                      generator, point_spacing(sub, index), DepthRange.of_segmentation(segment_kwargs), z,
+                      generator, point_spacing(sub, index), DepthRange(segment.min_depth, segment.max_depth), z,
                       background_distance(seg_depth > 0))
     return obs, pts
 

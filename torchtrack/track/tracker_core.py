@@ -254,18 +254,18 @@ class BatchTracker:
         d, cam = fu.decimate(depth, s.camera, self.config.process_width)
         tracking = s.pose is not None
         c = self.config
-        kw = c.segment_kwargs if s.camera_pose.floor_known else {"floor": "ransac", **c.segment_kwargs}
+        seg = c.segment
+        if not s.camera_pose.floor_known and seg.floor == "auto":
+            seg = replace(seg, floor="ransac")
         mask, planes, _ = fu.segment_frame(d, cam, s.gate if tracking else None, s.centre if tracking else None,
-                                           s.bbox, min_points=c.min_points, gate_radius=c.gate_radius,
-                                           roi_margin=c.roi_margin, min_component=c.min_component,
-                                           segment_kwargs=kw)
+                                           s.bbox, c.gate, seg)
         if s.gate is None or s.gate.planes != planes:
             s.gate = fu.SceneGate(cam, planes)
         if mask is None:
             s.observation, s.bbox = None, None
             return None, None
         s.bbox = fu.mask_bbox(mask)
-        ob, pts = fu.build_observation(d, cam, mask, s.space, s.generator, c.max_cloud_points, kw)
+        ob, pts = fu.build_observation(d, cam, mask, s.space, s.generator, c.max_cloud_points, seg)
         s.observation = ob
         return ob, (mask, pts)
 

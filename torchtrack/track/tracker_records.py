@@ -12,6 +12,7 @@ from typing import NamedTuple
 import torch
 
 from ..errors import TorchtrackError
+from ..sensor.segment import SegmentConfig
 from . import fusion as fu
 from . import local_opt as lo
 from .smoothing import OneEuroConfig
@@ -27,38 +28,61 @@ STAGES = ("segment", "features", "lookup", "local", "fusion", "refine", "output"
 class TrackerConfig:
     """Tracker settings (metres, seconds). The stages are described in :mod:`.tracker`."""
 
+    #: "full"; ablations "local" (local optimisation alone, from a standing pose) and "database"
+    #: (database lookup and scoring alone)
     mode: str = "full"
+    #: database poses kept per stream and lookup
     k: int = 8
+    #: tracking vertices (farthest-point order on the template) the local optimisation poses
     num_tracking_vertices: int = 600
+    #: Gauss-Newton iterations: of the local optimisation per frame; then of the refinement for
+    #: the local result, for database poses, and when (re-)initialising
     local_iterations: int = 2
     refine_iterations: int = 1
     database_iterations: int = 3
     init_iterations: int = 6
+    #: headings (radians) of the extra standing poses tried on (re-)initialisation, besides facing
+    #: the camera
     init_yaws: tuple[float, ...] = (1.5708, -1.5708, 3.1416)
+    #: the constant-velocity prediction adds this fraction of the last frame's motion
     prediction_gain: float = 0.5
+    #: depth is decimated to at most this width (pixels) before segmenting (None: full size)
     process_width: int | None = 320
+    #: at most this many cloud points (an even spread) go into the k-d tree
     max_cloud_points: int = 2500
-    min_points: int = 150
-    gate_radius: float = 1.2
-    roi_margin: float = 0.25
-    min_component: int = 20
+    #: geodesic extrema: at most this many pixels in the graph; edges longer than this (metres) cut
     geodesic_max_pixels: int = 1200
     geodesic_max_edge: float = 0.06
+    #: ambiguous left/right sides are queried with swapped labels too
     side_swaps: bool = True
+    #: re-rank ``rerank_candidates`` poses per query by the cloud's depth descriptor (databases with
+    #: descriptors)
     depth_rerank: bool = True
     rerank_candidates: int = 32
+    #: a tracked stream queries the database at least every ``lookup_every`` frames, and whenever its
+    #: local result scores worse than ``lookup_ratio`` times its running level (None: every frame)
     lookup_every: int = 6
     lookup_ratio: float | None = 1.25
+    #: a final score (metres) above ``lost_score`` for ``lost_after`` frames in a row reports lost
     lost_score: float = 0.05
     lost_after: int = 3
+    #: results carry the posed mesh (P, 3)
     return_vertices: bool = True
-    threads: int | None = 1  # torch intra-op threads while stepping (None: leave torch's setting)
+    #: torch intra-op threads while stepping (None: leave torch's setting)
+    threads: int | None = 1
+    #: frame rate of the stream (the output smoothing's time step)
     fps: float = 30.0
+    #: seed of each stream's random pair sampling
     seed: int = 0
+    #: the local optimisation, the late fusion and the output smoothing
     local: lo.LocalOptConfig = field(default_factory=lo.LocalOptConfig)
     fusion: fu.FusionConfig = field(default_factory=fu.FusionConfig)
     smoothing: OneEuroConfig = field(default_factory=OneEuroConfig)
-    segment_kwargs: dict = field(default_factory=dict)
+    #: the full segmentation (first frame, no track); a camera whose floor is unknown searches
+    #: for one (``floor="ransac"`` instead of "auto")
+    segment: SegmentConfig = field(default_factory=SegmentConfig)
+    #: the fast segmentation while tracking
+    gate: fu.GateConfig = field(default_factory=fu.GateConfig)
     #: a camera without extrinsics gets its pose from the depth
     #: (:func:`torchtrack.sensor.camera_pose.estimate_camera_pose`) on the first frame with
     #: somebody or a floor in view; every ``camera_check_every`` frames (0: never) the floor is
