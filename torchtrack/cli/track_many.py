@@ -169,7 +169,8 @@ def track_tasks(recordings: list[Recording], out: str | Path, args):
             record.unlink(missing_ok=True)
         inputs = [p for p in (r.sequence, actor, db, args.camera) if p and Path(p).exists()]
         tasks.append(Task(f"track_{name}", TASK_FUNCTION, {"argv": argv, "out": str(folder)}, str(record),
-                          f"recording {r.sequence} (list line {r.line})", inputs=tuple(inputs)))
+                          f"recording {r.sequence} (list line {r.line})", inputs=tuple(inputs),
+                          threads=args.threads or 1))
     return tasks
 
 
