@@ -76,8 +76,9 @@ from ..sensor.camera import (
 )
 from ..sensor.camera_pose import camera_from_angles
 from ..sensor.noise import KinectV1Noise
-from ..sensor.scene import LABEL_BODY, default_room, render_planes, render_scene
-from ..synth.motions import Motion, generate_motion, ground_poses, take_seed
+from ..sensor.scene import LABEL_BODY, default_room, render_planes
+from ..synth.dataset import scene_chunks
+from ..synth.motions import Motion, generate_motion, ground_poses, posed_joints, take_seed
 from .joint_error import JointError, joint_tracking_error
 from .surface_error import DEFAULT_QUANTILE, surface_error_frame
 
@@ -304,17 +305,14 @@ def _noise_generator(digest: str, chunk: int) -> torch.Generator:
 def render_clip(model: BodyModel, actor: Actor, poses: torch.Tensor, cfg: BenchmarkConfig, digest: str,
                 progress: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Render poses (T, 31) of ``actor`` with noise: depth_mm (T, H, W) uint16, body (T, H, W) bool."""
-    cam, planes = cfg.camera(), default_room(cfg.wall_y)
+    cam = cfg.camera()
     H, W = cam.shape
     T = poses.shape[0]
     depth_mm, body = np.zeros((T, H, W), np.uint16), np.zeros((T, H, W), bool)
-    rest = actor.rest_vertices.to(model.template)[None]
-    starts = range(0, T, _CHUNK)
-    for c, t0 in enumerate(tqdm(starts, desc=f"render {actor.name} {digest[:6]}", unit="chunk",
-                                disable=not progress, leave=False)):
+    chunks = scene_chunks(model, actor, poses, cam, planes=default_room(cfg.wall_y), chunk=_CHUNK)
+    for c, (t0, scene) in enumerate(tqdm(chunks, total=-(-T // _CHUNK), desc=f"render {actor.name} {digest[:6]}",
+                                         unit="chunk", disable=not progress, leave=False)):
         with torch.no_grad():
-            verts = model.pose_rest(rest, poses[t0:t0 + _CHUNK].to(model.template), normals=False).vertices
-            scene = render_scene(verts, model.faces, cam, planes)
             z, lab = cfg.noise.apply_with_labels(scene.depth, scene.labels, cam,
                                                  generator=_noise_generator(digest, c))
         depth_mm[t0:t0 + _CHUNK] = np.clip(np.round(z.cpu().numpy() * 1000.0), 0, 65535).astype(np.uint16)
@@ -360,15 +358,11 @@ def get_clip(model: BodyModel, actor: Actor, difficulty: str, cfg: BenchmarkConf
 
 def ground_truth(model: BodyModel, actor: Actor, poses: torch.Tensor, labels: Sequence[str],
                  chunk: int = 256) -> GroundTruth:
-    """Joints (T, 51, 3) and joint rotations (T, 51, 3, 3) of the actor posed by poses (T, 31)."""
-    rest = actor.rest_vertices.to(model.template)[None]
-    joints, rots = [], []
+    """Joints (T, 51, 3) and joint rotations (T, 51, 3, 3) of the actor posed by poses (T, 31)
+    (:func:`torchtrack.synth.motions.posed_joints`, as ``synth.dataset``'s ground truth)."""
     with torch.no_grad():
-        for t in range(0, poses.shape[0], chunk):
-            out = model.pose_rest(rest, poses[t:t + chunk].to(model.template), normals=False)
-            joints.append(out.joints)
-            rots.append(out.rotations)
-    return GroundTruth(poses, torch.cat(joints), torch.cat(rots), tuple(labels))
+        joints, rots = posed_joints(model, actor.rest_vertices, poses, chunk)
+    return GroundTruth(poses, joints, rots, tuple(labels))
 
 
 def calibration_depth(model: BodyModel, actor: Actor, camera: PinholeCamera, cfg: BenchmarkConfig) -> torch.Tensor:
@@ -376,8 +370,7 @@ def calibration_depth(model: BodyModel, actor: Actor, camera: PinholeCamera, cfg
     q = torch.cat([named_poses.calibration_pose(v) for v in ("front", "back")]).to(model.template)
     with torch.no_grad():
         q = ground_poses(model, actor.rest_vertices.to(model.template), q, torch.zeros(2))
-        verts = model.pose_rest(actor.rest_vertices.to(model.template)[None], q, normals=False).vertices
-        scene = render_scene(verts, model.faces, camera, default_room(cfg.wall_y))
+        _, scene = next(scene_chunks(model, actor, q, camera, planes=default_room(cfg.wall_y), chunk=2))
         gen = torch.Generator().manual_seed(_actor_code(actor.name) + 7 * cfg.seed)
         z = cfg.noise.apply(scene.depth, camera, generator=gen)
     return torch.round(z * 1000.0) / 1000.0

@@ -54,7 +54,7 @@ from ..sensor.camera import (
 )
 from ..sensor.depth_io import GroundTruth, SequenceWriter
 from ..sensor.noise import KinectV1Noise
-from ..sensor.scene import Plane, floor_plane, render_scene, wall_plane
+from ..sensor.scene import Plane, SceneRender, floor_plane, render_scene, wall_plane
 from .motions import Motion, ground_poses, posed_joints
 
 log = logging.getLogger(__name__)
@@ -157,22 +157,36 @@ def _with_boxes(verts: torch.Tensor, faces: torch.Tensor, start: int, boxes: Seq
     return torch.cat([verts, corners], 1), torch.cat([faces, _BOX_FACES.to(faces.device) + verts.shape[1]])
 
 
+def scene_chunks(model, actor: Actor, poses: torch.Tensor, camera: PinholeCamera, *,
+                 planes: Sequence[Plane] = (), chunk: int = 8, boxes: Sequence[SeatBox] = (),
+                 **render_kwargs) -> Iterator[tuple[int, SceneRender]]:
+    """The one path from motion to depth: poses (T, 31) of ``actor`` as given (no grounding),
+    posed by linear blend skinning and rendered noise-free with the planes (and seat boxes)
+    in chunks of ``chunk`` frames: yields (first frame, :class:`SceneRender` of b frames).
+    ``render_kwargs`` go to the renderer. Device and dtype follow ``model``."""
+    rest = actor.rest_vertices.to(model.template)[None]
+    poses = poses.to(model.template)
+    with torch.no_grad():
+        for start in range(0, poses.shape[0], chunk):
+            verts, faces = model.pose_rest(rest, poses[start:start + chunk], normals=False).vertices, model.faces
+            if boxes:
+                verts, faces = _with_boxes(verts, faces, start, boxes)
+            yield start, render_scene(verts, faces, camera, planes, **render_kwargs)
+
+
 def iter_clip(model, actor: Actor, poses: torch.Tensor, camera: PinholeCamera, *,
               noise: KinectV1Noise | None = None, planes: Sequence[Plane] = (), seed: int = 0,
               stream: int = STREAMS["sequence"], chunk: int = 8, progress: bool = False,
               desc: str = "render", boxes: Sequence[SeatBox] = ()) -> Iterator[tuple[int, torch.Tensor, torch.Tensor]]:
-    """Render poses (T, 31) of ``actor`` as given (no grounding) in chunks: yields
-    (first frame, depth (b, H, W) metres, body mask (b, H, W)). Device and dtype follow ``model``."""
-    rest = actor.rest_vertices.to(model.template)[None]
-    poses = poses.to(model.template)
+    """Render poses (T, 31) of ``actor`` as given (no grounding) in chunks (:func:`scene_chunks`),
+    with noise seeded per frame (:func:`frame_generator`): yields (first frame, depth (b, H, W)
+    metres, body mask (b, H, W)). Device and dtype follow ``model``."""
     T, F = poses.shape[0], model.faces.shape[0]
+    chunks = scene_chunks(model, actor, poses, camera, planes=planes, chunk=chunk, boxes=boxes,
+                          cull_backfaces=True, visibility=False)
     with tqdm(total=T, desc=desc, unit="frame", disable=not progress, leave=False) as bar, torch.no_grad():
-        for start in range(0, T, chunk):
+        for start, scene in chunks:
             q = poses[start:start + chunk]
-            verts, faces = model.pose_rest(rest, q, normals=False).vertices, model.faces
-            if boxes:
-                verts, faces = _with_boxes(verts, faces, start, boxes)
-            scene = render_scene(verts, faces, camera, planes, cull_backfaces=True, visibility=False)
             body_mask = scene.body_mask & (scene.body.face_index < F)
             depth = scene.depth
             if noise is not None and noise.enabled:
