@@ -67,17 +67,11 @@ from ..body import poses as named_poses
 from ..body import skeleton as sk
 from ..errors import DataFileError, TorchtrackError
 from ..io_utils import load_npz_checked, save_npz_checked
-from ..sensor.camera import (
-    BENCHMARK_EYE,
-    BENCHMARK_TARGET,
-    PinholeCamera,
-    camera_preset,
-    look_at,
-)
+from ..sensor.camera import BENCHMARK_EYE, PinholeCamera, camera_preset
 from ..sensor.camera_pose import camera_from_angles
 from ..sensor.noise import KinectV1Noise
 from ..sensor.scene import LABEL_BODY, default_room, render_planes
-from ..synth.dataset import scene_chunks
+from ..synth.dataset import benchmark_camera, scene_chunks
 from ..synth.motions import Motion, generate_motion, ground_poses, posed_joints, take_seed
 from .joint_error import JointError, joint_tracking_error
 from .surface_error import DEFAULT_QUANTILE, surface_error_frame
@@ -238,7 +232,7 @@ class BenchmarkConfig:
     def camera(self) -> PinholeCamera:
         """The clip camera with its true extrinsics (what the renderer and the metrics use)."""
         if self.view == "level":  # the historical placement, bit for bit (cached clips stay valid)
-            return camera_preset(self.preset, look_at(BENCHMARK_EYE, BENCHMARK_TARGET))
+            return benchmark_camera(self.preset)
         h, pitch, roll = CAMERA_VIEWS[self.view]
         T = camera_from_angles(h, np.radians(pitch), np.radians(roll), position_xy=BENCHMARK_EYE[:2])
         return camera_preset(self.preset, T)

@@ -45,13 +45,7 @@ from ..body import Actor
 from ..body import poses as named_poses
 from ..errors import TorchtrackError
 from ..io_utils import atomic_write_text, load_npz_checked
-from ..sensor.camera import (
-    BENCHMARK_EYE,
-    BENCHMARK_TARGET,
-    PinholeCamera,
-    camera_preset,
-    look_at,
-)
+from ..sensor.camera import BENCHMARK_EYE, BENCHMARK_TARGET, PinholeCamera, camera_preset, look_at
 from ..sensor.depth_io import GroundTruth, SequenceWriter
 from ..sensor.noise import KinectV1Noise
 from ..sensor.scene import Plane, SceneRender, floor_plane, render_scene, wall_plane
