@@ -63,3 +63,20 @@ def test_missing_file_and_not_an_archive(tmp_path):
     (tmp_path / "text.npz").write_text("hello")
     with pytest.raises(DataFileError, match="text.npz"):
         load_body_model_data(tmp_path / "text.npz")
+
+
+def test_model_path_follows_the_environment(tmp_path, monkeypatch):
+    """``$TORCHTRACK_MODEL`` picks the artifact ``BodyModel.load()`` reads; a missing one is an error naming it."""
+    from torchtrack.body import BodyModel, model_path
+
+    monkeypatch.delenv("TORCHTRACK_MODEL", raising=False)
+    assert model_path() == DEFAULT_MODEL_PATH
+    copy = tmp_path / "elsewhere.npz"
+    copy.write_bytes(DEFAULT_MODEL_PATH.read_bytes())
+    monkeypatch.setenv("TORCHTRACK_MODEL", str(copy))
+    assert model_path() == copy
+    m = BodyModel.load()
+    assert str(m.model_path) == str(copy) and m.num_vertices == 6449
+    monkeypatch.setenv("TORCHTRACK_MODEL", str(tmp_path / "missing.npz"))
+    with pytest.raises(DataFileError, match="missing.npz"):
+        BodyModel.load()
