@@ -66,11 +66,14 @@ class FreeSpacePairs(NamedTuple):
 
 def silhouette_distance(mask: torch.Tensor) -> torch.Tensor:
     """Distance (H, W) float32 in pixels from every pixel to the nearest foreground pixel of
-    mask (H, W) bool (the fusion's :func:`.fusion.background_distance`, which the tracker keeps
-    per observation as ``Observation.background_px``)."""
-    from .fusion import background_distance
+    mask (H, W) bool (0 on the foreground; a large value everywhere when it is empty); the tracker
+    keeps it per observation as ``Observation.background_px``."""
+    import cv2
 
-    return background_distance(mask)
+    m = mask.detach().cpu().numpy()
+    if not m.any():
+        return torch.full(m.shape, float(max(m.shape)), dtype=torch.float32)
+    return torch.from_numpy(cv2.distanceTransform((~m).astype("uint8"), cv2.DIST_L2, cv2.DIST_MASK_PRECISE))
 
 
 def toward_silhouette(dist: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:

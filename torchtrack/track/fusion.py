@@ -54,6 +54,7 @@ from ..errors import TorchtrackError
 from ..fit.correspondences import CloudIndex, DepthRange, in_view
 from ..sensor.camera import PinholeCamera
 from ..sensor.segment import SegmentConfig, segment_foreground
+from .free_space import silhouette_distance
 from .geodesic import geodesic_extrema, label_extrema
 from .local_opt import (
     Observation,
@@ -82,7 +83,6 @@ __all__ = [
     "limb_composites",
     "limb_hypotheses",
     "LIMB_DOFS",
-    "background_distance",
     "free_space_violation",
     "segment_frame",
     "select_best",
@@ -125,17 +125,6 @@ class Scores(NamedTuple):
     free_space: torch.Tensor | None = None
 
 
-def background_distance(mask: torch.Tensor) -> torch.Tensor:
-    """Distance (H, W) float32 in pixels from every pixel to the nearest foreground pixel of
-    mask (H, W) bool (0 on the foreground; a large value everywhere when it is empty)."""
-    import cv2
-
-    m = mask.detach().cpu().numpy()
-    if not m.any():
-        return torch.full(m.shape, float(max(m.shape)), dtype=torch.float32)
-    return torch.from_numpy(cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE))
-
-
 def free_space_violation(vertices: torch.Tensor, obs: Observation, dist_px: torch.Tensor,
                          cfg: FusionConfig) -> torch.Tensor:
     """Metres (..., M) by which model points vertices (..., M, 3) (model space) occupy space the
@@ -145,7 +134,7 @@ def free_space_violation(vertices: torch.Tensor, obs: Observation, dist_px: torc
     floor); over the person, how far they stand in front of the observed surface (beyond
     ``occlusion_tol``). Points outside the image or the depth range
     give 0 (unobserved).
-    ``dist_px`` (H, W) is :func:`background_distance` of the observation's mask."""
+    ``dist_px`` (H, W) is :func:`~.free_space.silhouette_distance` of the observation's mask."""
     proj = obs.camera.project(obs.space.to_world(vertices))
     uv = proj.pixels.round().long()
     H, W = obs.depth.shape
@@ -205,7 +194,7 @@ def score_hypotheses(posed: Posed, stream: torch.Tensor, observations: Sequence[
             continue
         if cfg.free_space_weight > 0:
             facing = ((v[hs] - obs.camera_position.to(v)) * nrm[hs]).sum(-1) < 0
-            dist = obs.background_px if obs.background_px is not None else background_distance(obs.depth > 0)
+            dist = obs.background_px if obs.background_px is not None else silhouette_distance(obs.depth > 0)
             fs = free_space_violation(v[hs], obs, dist, cfg)
             free[hs] = (fs * facing).sum(1) / facing.sum(1).clamp_min(1)
         vis = visible_mask(v[hs], nrm[hs], obs, cfg.occlusion_tol)
@@ -468,7 +457,7 @@ def build_observation(depth: torch.Tensor, camera: PinholeCamera, mask: np.ndarr
     index = CloudIndex(sub)
     obs = Observation(sub, index, pts.mean(0), seg_depth, camera, space, space.to_model(camera.position.float()),
                       generator, point_spacing(sub, index), DepthRange(segment.min_depth, segment.max_depth), z,
-                      background_distance(seg_depth > 0))
+                      silhouette_distance(seg_depth > 0))
     return obs, pts
 
 
