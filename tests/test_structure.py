@@ -34,11 +34,14 @@ def _is_package(name: str) -> bool:
 
 def private_accesses(source: str) -> list[tuple[int, str]]:
     """(line, text) of every ``<expr>._name`` whose receiver is not the object itself (self, cls,
-    super()) or a class defined in the same module."""
+    super()) or a class defined in the same module, and of every ``from module import _name``."""
     tree = ast.parse(source)
     own = OWN | {n.name for n in tree.body if isinstance(n, ast.ClassDef)}
     found = []
     for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module != "__future__":
+            found += [(node.lineno, f"from {'.' * node.level}{node.module or ''} import {a.name}")
+                      for a in node.names if a.name.startswith("_") and not a.name.startswith("__")]
         if not isinstance(node, ast.Attribute):
             continue
         attr = node.attr
@@ -137,6 +140,7 @@ def test_the_rules_catch_what_they_should():
     src = ("import a\n\nclass C:\n    def f(self, m):\n"
            "        return self._x, m._y, super()._z, t._replace(a=1), C._w\n")
     assert [t for _, t in private_accesses(src)] == ["m._y"]
+    assert [t for _, t in private_accesses("from .motions import _model, Motion\n")] == ["from .motions import _model"]
     assert import_cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
     assert import_edges("torchtrack.track.tracker", "from . import fusion as fu\nfrom ..body import Actor\n") == {
         "torchtrack.track.fusion", "torchtrack.body"}
