@@ -93,14 +93,21 @@ __all__ = [
 class FusionConfig:
     """Settings of the late fusion (metres)."""
 
+    #: hypotheses are posed on the first ``num_vertices`` tracking vertices
     num_vertices: int = 400
+    #: the cloud -> model term uses a fixed spread sample of ``num_cloud`` cloud points
     num_cloud: int = 200
+    #: every pair distance is capped at ``cap`` (metres), so outliers cost a bounded amount
     cap: float = 0.2
+    #: a vertex hidden behind the observed surface by more than this (metres) is not penalised
     occlusion_tol: float = 0.06
-    switch_margin: float = 0.002  # a database pose must beat the local result by this much
-    refine_challenger: bool = True  # also refine the best database pose when the local result wins
-    score_good: float = 0.012  # confidence 1 at or below
-    score_bad: float = 0.05  # confidence 0 at or above
+    #: a database pose must beat the local result by this much (metres) to replace it
+    switch_margin: float = 0.002
+    #: also refine the best database pose when the local result wins (the refined scores decide)
+    refine_challenger: bool = True
+    #: confidence is 1 at or below ``score_good`` and 0 at or above ``score_bad`` (metres)
+    score_good: float = 0.012
+    score_bad: float = 0.05
     #: weight of the free-space term: visible model points where the depth says "nothing here"
     #: (over background pixels: their distance to the silhouette; in front of the observed
     #: surface: by how much), metres, mean over the visible points (Ganapathi et al. 2012's

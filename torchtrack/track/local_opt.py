@@ -92,24 +92,35 @@ __all__ = [
 class LocalOptConfig:
     """Settings of the local optimisation (metres, radians; energies are mean squared distances)."""
 
+    #: pairs per stream and iteration: visible tracking vertices (mesh -> cloud) and random
+    #: cloud points (cloud -> mesh)
     num_mesh: int = 300
     num_cloud: int = 300
+    #: pairs farther apart than tau (metres) are point-to-point, nearer ones point-to-plane (Eq. 4)
     tau: float = TAU
+    #: IRLS weights of the pair distances: "huber" with threshold ``delta`` (metres)
     robust: str = "huber"
     delta: float = 0.03
+    #: pairs farther apart than this (metres) are dropped
     max_distance: float = 0.25
+    #: weights of the two directions (each direction's pair weights sum to its weight)
     mesh_weight: float = 1.0
     cloud_weight: float = 1.0
+    #: weight of the prior 0.5 * prior * |q_rot - q_ref_rot|^2 that keeps unobserved DoF still
     prior: float = 2e-5
+    #: Levenberg-Marquardt damping: initial value, factor after a rejected and after an accepted step
     damping: float = 1e-2
     damping_up: float = 4.0
     damping_down: float = 0.4
+    #: a vertex behind the observed surface by more than this (metres) is hidden
     occlusion_tol: float = 0.06
-    # mesh -> cloud pairs only from vertices at least this many pixels (of the observation's
-    # camera) inside the image border and this far (metres) inside the depth range
+    #: mesh -> cloud pairs only from vertices at least this many pixels (of the observation's
+    #: camera) inside the image border and this far (metres) inside the depth range
     border_margin_px: float = 2.0
     range_margin: float = 0.05
+    #: cloud -> mesh pairs may also pick vertices hidden behind the observed surface
     cloud_to_hidden: bool = False
+    #: steps are projected onto the joint limits (:func:`skeleton.dof_limits`)
     limits: bool = True
 
 
