@@ -76,13 +76,18 @@ def test_point_cloud_input_matches_depth_input(span_case, model13, near_camera):
     assert a.residual_p97_mm < 3.0  # only the coarse levels ran
 
 
-def test_view_is_guessed(model13, near_camera):
-    phi = torch.zeros(1, 13)
-    back = render_frames(model13, phi, near_camera, calibration_poses()[1:])
+@pytest.mark.parametrize("view", ["front", "back"])
+def test_view_is_guessed(model13, near_camera, view):
+    """A frame of either view, views not given: the guess picks the right one (a guesser that always
+    answered one view would fail one of the two cases) and the fitted yaw agrees."""
+    phi = torch.randn(1, 13, generator=torch.Generator().manual_seed(9))
+    k = ("front", "back").index(view)
+    frame = render_frames(model13, phi, near_camera, calibration_poses()[k:k + 1])
     cfg = FitConfig(check=False, levels=QUICK[:1], segment_kwargs=dict(floor=None))
-    r = fit_shape(back, near_camera, None, model=model13, config=cfg)
-    assert r.views[0][0] == "back"
-    assert abs(math.remainder(float(r.poses[0, 3]) - math.pi, 2 * math.pi)) < 0.1
+    r = fit_shape(frame, near_camera, None, model=model13, config=cfg)
+    assert r.views[0][0] == view
+    true_yaw = float(calibration_poses()[k, 3])
+    assert abs(math.remainder(float(r.poses[0, 3]) - true_yaw, 2 * math.pi)) < 0.1
 
 
 def test_bad_input_messages(model13, near_camera):
