@@ -292,10 +292,6 @@ def _clip_digest(cfg: BenchmarkConfig, model: BodyModel, actor: Actor, difficult
     return h.hexdigest()
 
 
-def _noise_generator(digest: str, chunk: int) -> torch.Generator:
-    return torch.Generator().manual_seed(int(digest[:12], 16) * 1000 + chunk)
-
-
 def render_clip(model: BodyModel, actor: Actor, poses: torch.Tensor, cfg: BenchmarkConfig, digest: str,
                 progress: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Render poses (T, 31) of ``actor`` with noise: depth_mm (T, H, W) uint16, body (T, H, W) bool."""
@@ -304,11 +300,12 @@ def render_clip(model: BodyModel, actor: Actor, poses: torch.Tensor, cfg: Benchm
     T = poses.shape[0]
     depth_mm, body = np.zeros((T, H, W), np.uint16), np.zeros((T, H, W), bool)
     chunks = scene_chunks(model, actor, poses, cam, planes=default_room(cfg.wall_y), chunk=_CHUNK)
+    seed0 = int(digest[:12], 16) * 1000  # noise of chunk c: one generator seeded seed0 + c
     for c, (t0, scene) in enumerate(tqdm(chunks, total=-(-T // _CHUNK), desc=f"render {actor.name} {digest[:6]}",
                                          unit="chunk", disable=not progress, leave=False)):
         with torch.no_grad():
             z, lab = cfg.noise.apply_with_labels(scene.depth, scene.labels, cam,
-                                                 generator=_noise_generator(digest, c))
+                                                 generator=torch.Generator().manual_seed(seed0 + c))
         depth_mm[t0:t0 + _CHUNK] = np.clip(np.round(z.cpu().numpy() * 1000.0), 0, 65535).astype(np.uint16)
         body[t0:t0 + _CHUNK] = ((lab == LABEL_BODY) & (z > 0)).cpu().numpy()
     return depth_mm, body
