@@ -121,18 +121,8 @@ def test_no_private_access_across_modules():
     assert not bad, "private members read from outside their object:\n" + "\n".join(bad)
 
 
-#: circles known and owned elsewhere, to be broken by their owners (each listed with the fix):
-#: depth_io.open_sequence dispatches to sensor.sources, whose readers subclass depth_io's
-#: DepthSequence (fix: the DepthSequence/Frame base in a module of its own, or the dispatch
-#: in a module above both)
-KNOWN_CYCLES = [
-    ["torchtrack.sensor.depth_io", "torchtrack.sensor.sources", "torchtrack.sensor.sources._common",
-     "torchtrack.sensor.sources.k4a_mkv", "torchtrack.sensor.sources.live", "torchtrack.sensor.sources.realsense"],
-]
-
-
 def test_no_import_cycles():
-    cycles = [c for c in import_cycles(_graph()) if c not in KNOWN_CYCLES]
+    cycles = import_cycles(_graph())
     assert not cycles, "import circles:\n" + "\n".join(" <-> ".join(c) for c in cycles)
 
 
