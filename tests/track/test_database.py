@@ -79,17 +79,20 @@ def _render_queries(model, db, actor, camera, rows):
 
 
 def test_rendered_noise_free_frames_retrieve_their_pose(body_model, small_db, m1, camera, gen):
-    rows = torch.randperm(small_db.size, generator=gen)[:48]
+    rows = torch.randperm(small_db.size, generator=gen)[:96]
     labelled, clouds, yaw = _render_queries(body_model, small_db, m1, camera, rows)
     perms = ft.side_swap_permutations()
     before = small_db.query_points(labelled, yaw, 16, perms)
     look = small_db.query_cloud(labelled, clouds, yaw, 16, perms)
     hit = look.indices[:, 0] == rows
     first = float(hit.float().mean())
-    # measured on these 48 frames: effector features alone 33 % first (65 % in the top 16);
-    # with the depth-descriptor re-ranking 89.6 % first (43 / 48), 100 % in the top 16; the
-    # five misses are near-twin (mirrored) poses, 4-17 mm pelvis-aligned joint error
-    assert first >= 0.85
+    # measured on 96 frames: effector features alone 38.5 % first; with the depth-descriptor
+    # re-ranking 91.7 % first, 100 % in the top 16 (on the first 48 of them 89.6 %; the misses are
+    # near-twin (mirrored) poses, 4-19 mm pelvis-aligned joint error). The first-hit rate is a
+    # binomial proportion: at p = 0.90 over n = 96 frames its standard error is
+    # sqrt(p (1 - p) / n) = 0.031, so the bound 0.81 is 3 standard errors below (before, 0.85 over 48
+    # frames was 1 standard error below: the worst of 31 seeds scored 0.854)
+    assert first >= 0.81
     assert float((look.indices == rows[:, None]).any(1).float().mean()) >= 0.95
     assert first > float((before.indices[:, 0] == rows).float().mean()) + 0.3
     assert bool((look.distances[:, 1:] >= look.distances[:, :-1]).all())
