@@ -44,6 +44,25 @@ def clip(body_model, m1, camera):
 
 
 @pytest.fixture(scope="module")
+def moving_clip(body_model, m1, camera):
+    """1 s of take 2 of D2 from t = 1 s (arms and legs in motion: the first frame's pose held for the
+    whole second is 54 mm off, against 6 mm on ``clip``), M1, noise-free, in the room."""
+    return _clip(body_model, m1, camera, "D2", 1.0, start=1.0)
+
+
+def _reference_errors(model, actor, clip) -> dict[str, float]:
+    """Mean joint error (mm) of trackers that do nothing: "standing", the calibration pose at the true
+    pelvis position (a generous trivial tracker), and "frozen", the true pose of the first frame held
+    (a tracker that stops updating after a perfect start)."""
+    stand = named_poses.calibration_pose().expand(clip.poses.shape[0], -1).clone()
+    stand[:, :3] = clip.poses[:, :3]
+    standing = model.pose_rest(actor.rest_vertices[None].expand(stand.shape[0], -1, -1), stand, normals=False).joints
+    err = {"standing": [_error_mm(SimpleNamespace(joints=standing[t]), clip.joints[t]) for t in range(len(stand))],
+           "frozen": [_error_mm(SimpleNamespace(joints=clip.joints[0]), clip.joints[t]) for t in range(len(stand))]}
+    return {k: float(np.mean(v)) for k, v in err.items()}
+
+
+@pytest.fixture(scope="module")
 def empty_room(camera):
     return render_planes(camera, default_room())[0]
 
@@ -73,9 +92,25 @@ def test_tracks_a_clip_better_than_standing(body_model, m1, small_db, camera, cl
         q[0, :3] = clip.poses[t, :3]  # the standing pose at the true pelvis: a generous trivial tracker
         trivial.append(_error_mm(SimpleNamespace(joints=body_model.pose_rest(m1.rest_vertices[None], q).joints[0]),
                                  clip.joints[t]))
-    assert np.mean(errors) < 40.0, errors
+    # measured 8.2 mm mean (10.7 max); the bound is about 2x. Standing at the true pelvis: 118 mm.
+    assert np.mean(errors) < 17.0, errors
     assert np.mean(errors) < 0.5 * np.mean(trivial)
+    assert _reference_errors(body_model, m1, clip)["standing"] > 17.0
     assert r.timings.total_ms > 0 and r.timings.segment_ms > 0
+
+
+def test_moving_clip_where_doing_nothing_fails(body_model, m1, small_db, camera, moving_clip):
+    """A clip in motion: the tracker's bound (about 2x its measured 11.2 mm mean, 19.4 mm worst
+    frame) is failed by a tracker that stands at the true pelvis (138 mm) and by one that holds the
+    first frame's true pose (54 mm). (The true pose of the previous frame, one frame late, scores
+    4.3 mm here: no bound a tracker meets can fail it.)"""
+    tracker = Tracker(body_model, m1, small_db, camera)
+    errors = [_error_mm(tracker.step(moving_clip.depth[t]), moving_clip.joints[t])
+              for t in range(moving_clip.depth.shape[0])]
+    bound = 23.0
+    assert np.mean(errors) < bound, errors
+    ref = _reference_errors(body_model, m1, moving_clip)
+    assert ref["standing"] > 2 * bound and ref["frozen"] > 2 * bound, ref
 
 
 def test_empty_frames_are_lost_and_the_track_recovers(body_model, m1, small_db, camera, clip, empty_room):
@@ -94,7 +129,7 @@ def test_empty_frames_are_lost_and_the_track_recovers(body_model, m1, small_db, 
         r = tracker.step(clip.depth[t])
         assert not r.lost
         errors.append(_error_mm(r, clip.joints[t]))
-    assert max(errors[3:]) < 40.0, errors  # back to tracking within a few frames
+    assert max(errors[3:]) < 19.0, errors  # back to tracking within a few frames (measured 7.1-9.4 mm)
 
 
 def test_batch_of_two_equals_two_single_trackers(body_model, m1, small_db, camera, clip):
@@ -123,7 +158,7 @@ def test_baseline_runs_through_the_same_interface(body_model, m1, mean_db, camer
     height_ratio = float(body_model.template[:, 2].max() / m1.rest_vertices[:, 2].max())
     assert abs(float(scale[2]) - height_ratio) < 0.03  # the cloud is squeezed to the mean body's height
     assert tracker.actor.source == "mean"
-    assert np.mean(errors) < 80.0
+    assert np.mean(errors) < 55.0  # measured 27.6 mm (the mean body's joints sit elsewhere)
 
 
 def test_ablations_run(body_model, m1, small_db, camera, clip):
@@ -133,7 +168,7 @@ def test_ablations_run(body_model, m1, small_db, camera, clip):
         a, b = local.step(clip.depth[t]), db_only.step(clip.depth[t])
         assert not a.lost and not b.lost
     assert b.source == "database"
-    assert _error_mm(a, clip.joints[3]) < 60.0
+    assert _error_mm(a, clip.joints[3]) < 14.0  # measured 7.0 mm
 
 
 def test_database_of_another_actor_is_refused(body_model, small_db, camera):
@@ -176,12 +211,12 @@ def test_cli_track_writes_every_output(body_model, m1, small_db, camera, clip, t
     assert data["joints"].shape == (6, 51, 3) and data["joints_camera"].shape == (6, 51, 3)
     assert np.allclose(data["T_cam_from_world"], camera.T_cam_from_world.numpy())
     truth_cam = camera.world_to_camera(clip.joints[5]).numpy()
-    assert np.abs(data["joints_camera"][5][EV] - truth_cam[EV]).max() < 0.15
+    assert np.abs(data["joints_camera"][5][EV] - truth_cam[EV]).max() < 0.05  # measured 0.024 m
     header = (out / "joints.csv").read_text().splitlines()[0].split(",")
     assert header[4:7] == [f"{sk.JOINT_NAMES[0]}_{c}" for c in "xyz"]
     assert header[4 + 51 * 3:7 + 51 * 3] == [f"cam_{sk.JOINT_NAMES[0]}_{c}" for c in "xyz"]
     assert len(header) == 4 + 2 * 51 * 3 and header[4 + 51 * 3].startswith("cam_")
-    assert np.abs(data["joints"][5][EV] - clip.joints[5][EV].numpy()).max() < 0.15
+    assert np.abs(data["joints"][5][EV] - clip.joints[5][EV].numpy()).max() < 0.05
     assert len((out / "joints.csv").read_text().splitlines()) == 7
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames"] == 6 and summary["camera_pose"]["source"] == "given"
