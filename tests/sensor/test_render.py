@@ -199,3 +199,17 @@ def test_bad_inputs():
         render_depth(torch.zeros(2, 3, 2), torch.tensor([[0, 1, 2]]), cam)
     with pytest.raises(TorchtrackError, match="out of range"):
         render_depth(torch.zeros(3, 3), torch.tensor([[0, 1, 3]]), cam)
+
+
+def test_device_and_dtype_match_ray_caster(posed_bodies, bench_camera_320, device, dtype):
+    """The rasteriser on ``device`` in ``dtype``: depth and dtype follow the vertices, and the image
+    matches the Embree ray caster like the float32 CPU render does."""
+    V, F = posed_bodies
+    out = render_depth(V[:1].to(device, dtype), F.to(device), bench_camera_320)
+    assert out.depth.dtype == dtype and out.depth.device.type == device.type
+    ref, _ = raycast_depth(V[0], F, bench_camera_320)
+    median, p99, iou = compare(out.depth[0].cpu(), ref)
+    assert median < 0.5e-3 and p99 < 0.5e-3 and iou > 0.99
+    cpu32 = render_depth(V[:1], F, bench_camera_320)
+    assert (out.face_index[0].cpu() == cpu32.face_index[0]).float().mean() > 0.999
+    assert (out.vertex_visible[0].cpu() == cpu32.vertex_visible[0]).float().mean() > 0.999
