@@ -30,10 +30,10 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+from ..body import kinematics as kin
 from ..sensor.camera import PinholeCamera, Projection
 from ..sensor.render import render_depth
 
@@ -90,18 +90,9 @@ class CloudIndex:
 
 
 def vertex_face_table(faces: torch.Tensor, num_vertices: int) -> torch.Tensor:
-    """Faces incident to each vertex, (P, D) long padded with -1 (D = the largest valence)."""
-    f = faces.detach().cpu().numpy().astype(np.int64)
-    vert = f.reshape(-1)
-    face = np.repeat(np.arange(f.shape[0]), 3)
-    order = np.argsort(vert, kind="stable")
-    vert, face = vert[order], face[order]
-    counts = np.bincount(vert, minlength=num_vertices)
-    start = np.cumsum(counts) - counts
-    rank = np.arange(vert.size) - start[vert]
-    table = np.full((num_vertices, max(int(counts.max()), 1)), -1, dtype=np.int64)
-    table[vert, rank] = face
-    return torch.as_tensor(table, device=faces.device)
+    """Faces incident to each vertex, (P, D) long padded with -1 (D = the largest valence):
+    :func:`torchtrack.body.kinematics.vertex_face_table` with that padding."""
+    return kin.vertex_face_table(faces, num_vertices, pad=-1)
 
 
 class VisibleSurface(NamedTuple):
