@@ -56,20 +56,28 @@ def test_nearest_rows_equals_brute_force(gen):
     assert torch.equal(lo.nearest_rows(x, y), torch.cdist(x, y).argmin(-1))
 
 
-def test_pose_body_matches_pose_rest_and_jacobian(body_model, template, gen):
-    actor, ids, tpl = template
-    q = _random_pose(gen, 3)
-    posed = lo.pose_body(body_model, tpl, q, jacobian=True)
-    ref = body_model.pose_rest(actor.rest_vertices[None].expand(3, -1, -1), q)
-    assert torch.allclose(posed.vertices, ref.vertices[:, ids], atol=1e-5)
-    assert torch.allclose(posed.joints, ref.joints, atol=1e-5)
+def test_pose_body_matches_pose_rest_and_jacobian(model_on, template, gen, device, dtype):
+    """The local optimiser's posing of its vertex subset, on each device and dtype, against the body
+    model's full forward pass and Jacobian (float64 to rounding, float32 to 1e-5)."""
+    m = model_on
+    actor, ids, _ = template
+    rest = actor.rest_vertices.to(device, dtype)
+    tpl = lo.body_template(m, rest, ids.to(device))
+    q = _random_pose(gen, 3).to(device, dtype)
+    tol = 1e-5 if dtype == torch.float32 else 1e-10
+    posed = lo.pose_body(m, tpl, q, jacobian=True)
+    assert posed.vertices.dtype == dtype and posed.vertices.device.type == device.type
+    ref = m.pose_rest(rest[None].expand(3, -1, -1), q)
+    idx = ids.to(device)
+    assert torch.allclose(posed.vertices, ref.vertices[:, idx], atol=tol)
+    assert torch.allclose(posed.joints, ref.joints, atol=tol)
     # LBS-rotated rest normals vs the re-triangulated normals: close, not equal
-    cos = (posed.normals * ref.normals[:, ids]).sum(-1)
+    cos = (posed.normals * ref.normals[:, idx]).sum(-1)
     assert float(cos.median()) > 0.995
-    jac = body_model.pose_jacobian_rest(actor.rest_vertices[None].expand(3, -1, -1), q, ids).vertices_pose
-    assert torch.allclose(posed.jacobian, jac, atol=1e-5)
-    full = body_model.skin(actor.rest_vertices[None].expand(3, -1, -1), posed.transforms)
-    assert torch.allclose(full, ref.vertices, atol=1e-5)
+    jac = m.pose_jacobian_rest(rest[None].expand(3, -1, -1), q, idx).vertices_pose
+    assert torch.allclose(posed.jacobian, jac, atol=tol)
+    full = m.skin(rest[None].expand(3, -1, -1), posed.transforms)
+    assert torch.allclose(full, ref.vertices, atol=tol)
 
 
 def _observation(body_model, actor, pose, camera, gen):
