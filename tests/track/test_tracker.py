@@ -215,7 +215,8 @@ def test_cli_track_writes_every_output(body_model, m1, small_db, camera, clip, t
     header = (out / "joints.csv").read_text().splitlines()[0].split(",")
     assert header[4:7] == [f"{sk.JOINT_NAMES[0]}_{c}" for c in "xyz"]
     assert header[4 + 51 * 3:7 + 51 * 3] == [f"cam_{sk.JOINT_NAMES[0]}_{c}" for c in "xyz"]
-    assert len(header) == 4 + 2 * 51 * 3 and header[4 + 51 * 3].startswith("cam_")
+    assert len(header) == 4 + 2 * 51 * 3 + 51 and header[4 + 51 * 3].startswith("cam_")
+    assert header[4 + 2 * 51 * 3:] == [f"conf_{n}" for n in sk.JOINT_NAMES]  # per-joint confidence last
     assert np.abs(data["joints"][5][EV] - clip.joints[5][EV].numpy()).max() < 0.05
     assert len((out / "joints.csv").read_text().splitlines()) == 7
     summary = json.loads((out / "summary.json").read_text())
