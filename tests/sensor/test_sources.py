@@ -222,3 +222,39 @@ def test_frame_store_drops_frames_with_repeated_timestamps():
     store.keep(keep)
     store.append(np.full((3, 4), 9, np.uint16))
     assert [int(store[i][0, 0]) for i in range(len(store))] == [0, 1, 4, 5, 9]
+
+
+def _shrink_block(data: bytes, k: int, n: int) -> bytes:
+    """The file with frame k's depth block n bytes short (its SimpleBlock, Cluster and Segment
+    sizes adjusted: the writer uses 8-byte sizes), i.e. a well-formed file with a bad frame."""
+    def size_at(b, i):
+        return int.from_bytes(b[i + 1:i + 8], "big")
+
+    def set_size(b, i, v):
+        b[i + 1:i + 8] = v.to_bytes(7, "big")
+
+    b = bytearray(data)
+    seg = data.index(bytes.fromhex("18538067")) + 4
+    clusters = [i for i in range(len(data)) if data.startswith(bytes.fromhex("1f43b675"), i)]
+    c = clusters[k] + 4
+    tc = c + 8  # the Timecode element: E7, an 8-byte size, its value; then the SimpleBlock (A3)
+    blk = tc + 1 + 8 + size_at(data, tc + 1)
+    assert data[blk] == 0xA3
+    blk += 1
+    end = blk + 8 + size_at(data, blk)
+    for at in (seg, c, blk):
+        set_size(b, at, size_at(data, at) - n)
+    del b[end - n:end]
+    return bytes(b)
+
+
+def test_mkv_wrong_size_block_is_one_lost_frame(mkv, tmp_path):
+    path, units, _ = mkv
+    bad = tmp_path / "bad_block.mkv"
+    bad.write_bytes(_shrink_block(path.read_bytes(), 1, 640))
+    seq = open_sequence(bad)
+    assert len(seq) == FRAMES
+    with pytest.raises(FrameError, match="bad_block.mkv.*frame 1.*bytes") as e:
+        seq.depth(1)
+    assert e.value.reason == "truncated" and e.value.frame == 1
+    assert all(np.array_equal(seq.raw(i), units[i]) for i in (0, 2, 3))
