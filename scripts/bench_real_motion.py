@@ -35,6 +35,7 @@ def main() -> None:
     ap.add_argument("--camera-unknown", action="store_true")
     ap.add_argument("--db-size", type=int, default=RealMotionConfig.db_size)
     ap.add_argument("--max-trials", type=int, default=None)
+    ap.add_argument("--trials", nargs="+", default=None, help="only these trials (e.g. 006_10 006_13)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--no-mocap", action="store_true", help="databases without the shipped mocap poses (A/B)")
     ap.add_argument("--free-space-weight", type=float, default=None, help="tracker free-space weight (A/B)")
@@ -55,7 +56,7 @@ def main() -> None:
                            mocap=not args.no_mocap, free_space_weight=args.free_space_weight,
                            limb_candidates=args.limb_candidates,
                            local_free_space_weight=args.local_free_space_weight, subjects=tuple(args.subjects),
-                           trackers=tuple(args.trackers))
+                           trackers=tuple(args.trackers), trials=None if args.trials is None else tuple(args.trials))
     res = run_real_motion(cfg, pictures=args.pictures)
     clips, joints = summary_tables(res)
     modes = failure_table(res)

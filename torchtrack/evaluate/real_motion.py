@@ -62,6 +62,8 @@ class RealMotionConfig:
     db_size: int = 20_000
     surface_every: int = 5
     max_trials: int | None = None
+    #: only these trials (file stems, e.g. "006_10"), None: every trial of ``subjects``
+    trials: tuple[str, ...] | None = None
     #: largest distance (metres) of a window's root from its mean before the drift is removed
     max_extent: float = 0.9
     data_root: Path | None = None
@@ -112,6 +114,8 @@ def test_trial_files(cfg: RealMotionConfig) -> list[Path]:
     patterns = [(folder, f"{s}_*.bvh" if folder == "cmu-mocap" else f"{s:03d}_*.bvh")
                 for s in cfg.subjects for folder in ("cmu-mocap", "cmu-cc")]
     files = [p for folder, pattern in patterns for p in sorted((root / folder).glob(pattern))]
+    if cfg.trials is not None:
+        files = [p for p in files if p.stem in set(cfg.trials)]
     if not files:
         raise TorchtrackError(f"{root}: no trials of subjects {list(cfg.subjects)} found")
     return files[: cfg.max_trials] if cfg.max_trials else files

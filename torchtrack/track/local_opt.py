@@ -39,6 +39,11 @@ pairs are rebuilt at every iteration; a step is kept when the energy of the
 and the damping grows. Joint limits by projection (:func:`skeleton.dof_limits`).
 A weak prior ``0.5 * prior * |q_rot - q_ref_rot|^2`` keeps unobserved DoF still.
 
+Free space (``LocalOptConfig.free_space``, :mod:`.free_space`): tracking vertices over
+pixels where the depth shows nothing are pulled towards the silhouette in the image
+plane; its pairs, like the data pairs, are rebuilt per iteration and held for the
+acceptance test.
+
 Glossary: B streams, M tracking vertices, n pairs per stream, N cloud points, J joints.
 """
 
@@ -58,6 +63,7 @@ from ..body import skeleton as sk
 from ..fit.correspondences import CloudIndex, DepthRange, in_view
 from ..fit.energy import TAU, robust_cost, robust_weights
 from ..sensor.camera import PinholeCamera
+from .free_space import FreeSpaceConfig, free_space_energy, free_space_pairs, free_space_system
 
 __all__ = [
     "BodyTemplate",
@@ -122,6 +128,8 @@ class LocalOptConfig:
     cloud_to_hidden: bool = False
     #: steps are projected onto the joint limits (:func:`skeleton.dof_limits`)
     limits: bool = True
+    #: the free-space term (:mod:`.free_space`): model points over pixels the depth shows empty
+    free_space: FreeSpaceConfig = field(default_factory=FreeSpaceConfig)
 
 
 class SpaceMap(NamedTuple):
@@ -527,12 +535,19 @@ def gn_iterate(model, template: BodyTemplate, state: GNState, observations: Sequ
     for it in range(iterations):
         pairs = make_pairs(posed, observations, cfg)
         H, g, e_data = normal_equations_batched(posed, pairs, cfg)
+        free = None
+        if cfg.free_space.weight > 0:  # model points over empty space (see .free_space)
+            free = free_space_pairs(posed.vertices, observations, cfg.free_space)
+            H_f, g_f, e_f = free_space_system(posed.vertices, posed.jacobian, free, cfg.free_space)
+            H, g, e_data = H + H_f, g + g_f, e_data + e_f
         ph, pg = _prior_terms(q, ref, cfg.prior)
         e_old = e_data + _prior_energy(q, ref, cfg.prior)
         cand = _clamp(q + _damped_solve(H + torch.diag_embed(ph.expand_as(q)), g + pg, mu), limits)
         jac = keep_jacobian or it < iterations - 1
         posed_c = pose_body(model, template, cand, jacobian=jac)
         e_new = pair_energy(posed_c, pairs, cfg) + _prior_energy(cand, ref, cfg.prior)
+        if free is not None:
+            e_new = e_new + free_space_energy(posed_c.vertices, free, cfg.free_space)
         acc = e_new < e_old
         q = torch.where(acc[:, None], cand, q)
         mu = torch.where(acc, mu * cfg.damping_down, mu * cfg.damping_up).clamp(1e-6, 1e4)
