@@ -175,9 +175,16 @@ def test_raw_frames(tmp_path):
     assert torch.allclose(seq[2].depth, torch.from_numpy(mm[2].astype(np.float32)) / 1000)
     with pytest.raises(DataFileError, match="COPYING.*12 bytes, expected 320x240x2 = 153600"):
         read_raw_depth(tmp_path / "COPYING", 320, 240)
-    bad = RawSequence.from_folder(tmp_path, CAM)                # COPYING matches "*"
-    with pytest.raises(DataFileError, match="COPYING"):
-        bad[0]
+    # "*" skips documentation that travels with frames (COPYING, README.md, camera.json) ...
+    (tmp_path / "README.md").write_text("about these frames")
+    (tmp_path / "camera.json").write_text("{}")
+    everything = RawSequence.from_folder(tmp_path, CAM)
+    assert [f.name for f in everything.files] == ["frame-000", "frame-001", "frame-002"]
+    # ... but not a short frame, which is an error naming it
+    (tmp_path / "frame-003").write_bytes(b"\0" * 100)
+    bad = RawSequence.from_folder(tmp_path, CAM)
+    with pytest.raises(DataFileError, match="frame-003.*100 bytes"):
+        bad[3]
     with pytest.raises(DataFileError, match="no files match"):
         RawSequence.from_folder(tmp_path, CAM, pattern="*.png")
 

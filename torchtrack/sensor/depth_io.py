@@ -432,6 +432,15 @@ class StackSequence(ArraySequence):
         return _to_metres(a, self.scale)
 
 
+_DOCUMENTATION_SUFFIXES = {".txt", ".md", ".rst", ".json", ".csv", ".yaml", ".yml", ".html", ".pdf"}
+
+
+def _is_documentation(path: Path) -> bool:
+    """A file that travels with raw frames but is not one: COPYING, LICENSE, README, *.txt, camera.json, ..."""
+    stem = path.stem
+    return path.suffix.lower() in _DOCUMENTATION_SUFFIXES or (stem.isalpha() and stem.isupper())
+
+
 class RawSequence(DepthSequence):
     """Headerless raw frames (one file each, sorted by name) with a given camera."""
 
@@ -447,7 +456,8 @@ class RawSequence(DepthSequence):
         folder = Path(folder)
         if not folder.is_dir():
             raise DataFileError(folder, "raw frame folder not found")
-        files = sorted(p for p in folder.glob(pattern) if p.is_file() and not p.name.startswith("."))
+        files = sorted(p for p in folder.glob(pattern) if p.is_file() and not p.name.startswith(".")
+                       and not _is_documentation(p))
         if not files:
             raise DataFileError(folder, f"no files match {pattern!r}")
         return cls(files, camera, **kwargs)
