@@ -137,6 +137,7 @@ def main(argv=None) -> int:
     p.add_argument("--seconds", type=float, default=3.0)
     p.add_argument("--smoothing", nargs="+", default=list(SMOOTHING_PRESETS))
     p.add_argument("--fit", action="store_true", help="fit the confidence model on the fit actors")
+    p.add_argument("--gltf-only", action="store_true", help="only part 1 (the 4-weight error), no tracking")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -145,6 +146,8 @@ def main(argv=None) -> int:
     weight_err = []
     for info, clip in _clips(args.fit_actors + args.test_actors, args.seconds):
         weight_err.append(gltf.four_weight_error(info.model, info.actor.rest_vertices, clip.poses).max())
+        if args.gltf_only:
+            continue
         raw = track_clip(info, clip)
         for name in args.smoothing:
             r = smoothed(info, raw, name)
@@ -152,7 +155,11 @@ def main(argv=None) -> int:
             print(f"{info.actor_name} {info.difficulty} {name}: {r['fps']:.1f} fps, eval-joint error "
                   f"{1e3 * r['err'][:, EVAL].mean():.1f} mm", flush=True)
     results["gltf_four_weight_error_max_mm"] = float(1e3 * max(weight_err))
-    print(f"glTF 4-weight skinning error: max {1e3 * max(weight_err):.3f} mm over all ground-truth frames")
+    print(f"glTF 4-weight skinning error: max {1e3 * max(weight_err):.3f} mm over all ground-truth frames; "
+          f"per clip {', '.join(f'{1e3 * e:.2f}' for e in weight_err)}")
+    if args.gltf_only:
+        print(f"wrote {write_json('export_gltf', results, args.out)}")
+        return 0
 
     def stack(actors):
         keys = [k for k in data if k[0] in actors and k[2] == "off"]

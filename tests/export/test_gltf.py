@@ -195,3 +195,20 @@ def test_export_command_writes_glb_and_joint_sets_and_names_bad_folders(tracked,
         run_cli(["export", str(out), "--gltf", str(tmp_path / "x.glb"), "--actor", "F1"])
     with pytest.raises(UsageError, match="nothing to export"):
         run_cli(["export", str(out)])
+
+
+def test_chosen_four_influences_beat_the_four_largest(body_model, m1):
+    from torchtrack.export.gltf import fit_four_weights, four_weights, lbs
+    from torchtrack.synth.motions import generate_motion
+
+    q = generate_motion("D2", 3.0, 5, model=body_model).poses[::3]  # not one of the sample poses
+    with torch.no_grad():
+        out = body_model.pose_rest(m1.rest_vertices[None], q, normals=False)
+        o = body_model.rest_joints(m1.rest_vertices[None])[0].double().numpy()
+    args = (m1.rest_vertices.double().numpy(), o, out.rotations.double().numpy(), out.joints.double().numpy())
+    ref = out.vertices.double().numpy()
+    top = np.linalg.norm(lbs(*args, *four_weights(body_model.skin_joints.numpy(),
+                                                    body_model.skin_weights.numpy())) - ref, axis=-1).max()
+    j, w = fit_four_weights(body_model, m1.rest_vertices)
+    fit = np.linalg.norm(lbs(*args, j, w) - ref, axis=-1).max()
+    assert np.allclose(w.sum(1), 1) and (w >= 0).all() and fit < 0.8 * top, (fit, top)  # measured 0.88 vs 1.47 mm

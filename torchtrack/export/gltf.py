@@ -10,8 +10,9 @@ What the file holds:
 * ``JOINTS_0`` / ``WEIGHTS_0``: at most 4 influences per vertex, as glTF requires. A joint
   without DoF (fingers, clavicles, toes) moves rigidly with its nearest rotating
   ancestor-or-self, so its weight is first added to that joint's (exact: both have the same
-  skinning transform); of the merged influences the 4 largest are kept and renormalised to
-  sum to 1. :func:`four_weight_error` measures what the truncation costs;
+  skinning transform); a vertex with more than 4 merged influences (about 3 % of them) keeps
+  the 4 whose renormalised skinning is closest to the full one over sample poses
+  (:func:`fit_four_weights`). :func:`four_weight_error` measures what the limit costs;
 * one animation ("track"): a rotation per joint per frame (LINEAR, quaternions of the joint's
   rotation relative to its parent) and the root (pelvis) translation, at the recording's
   timestamps minus the first one (seconds).
@@ -37,7 +38,7 @@ from ..body import skeleton as sk
 from ..errors import TorchtrackError
 from ..io_utils import atomic_write_bytes
 
-__all__ = ["Y_UP_FROM_Z_UP", "SkinnedAnimation", "four_weight_error", "four_weights", "rotating_source",
+__all__ = ["Y_UP_FROM_Z_UP", "SkinnedAnimation", "four_weight_error", "fit_four_weights", "four_weights", "rotating_source",
            "skinned_animation", "write_gltf"]
 
 #: (3, 3) rotation taking torchtrack world coordinates (+Z up, facing -Y) to glTF's (+Y up, facing +Z).
@@ -100,10 +101,56 @@ def four_weights(skin_joints: np.ndarray, skin_weights: np.ndarray) -> tuple[np.
     return np.where(w > 0, order, 0), w
 
 
+def _sample_poses(model) -> torch.Tensor:
+    """Poses (S, 31) the choice of 4 influences is made over: procedural D1-D4 motions of seeds
+    the benchmark does not use, every 2nd frame of 3 s each."""
+    from ..synth.motions import generate_motion
+
+    return torch.cat([generate_motion(d, 3.0, s + k, model=model).poses[::2]
+                      for s in (7919, 104729, 31337) for k, d in enumerate(("D1", "D2", "D3", "D4"))])
+
+
+def fit_four_weights(model, rest_vertices: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """(P, 4) joints and weights for glTF: :func:`four_weights`, except that a vertex with more
+    than 4 (merged) influences keeps the 4 of them (weights renormalised) whose skinning is
+    closest to the full one at worst over :func:`_sample_poses`, not simply the 4 largest.
+    Vertices with at most 4 influences keep their exact weights."""
+    import itertools
+
+    joints = model.skin_joints.cpu().numpy()
+    j4, w4 = four_weights(joints, model.skin_weights.cpu().numpy())
+    src = rotating_source()[joints]
+    P = src.shape[0]
+    dense = np.zeros((P, sk.NUM_JOINTS))
+    np.add.at(dense, (np.arange(P)[:, None].repeat(src.shape[1], 1), src), model.skin_weights.cpu().numpy())
+    many = np.where((dense > 0).sum(1) > 4)[0]
+    if not len(many):
+        return j4, w4
+    rest = rest_vertices.to(model.template)[None]
+    with torch.no_grad():
+        out = model.pose_rest(rest, _sample_poses(model).to(model.template), normals=False)
+    R, g = out.rotations.double().cpu().numpy(), out.joints.double().cpu().numpy()
+    o = model.rest_joints(rest)[0].double().cpu().numpy()
+    V, target = rest[0].double().cpu().numpy(), out.vertices.double().cpu().numpy()
+    j4, w4 = j4.copy(), w4.copy()
+    for p in many:
+        inf = np.where(dense[p] > 0)[0]
+        u = np.einsum("skab,kb->ska", R[:, inf], V[p] - o[inf]) + g[:, inf]  # (S, K, 3) per influence
+        subs = np.asarray(list(itertools.combinations(range(len(inf)), 4)))  # (n, 4)
+        w = dense[p, inf][subs]
+        w = w / w.sum(1, keepdims=True)
+        moved = np.einsum("nk,snka->sna", w, u[:, subs])  # (S, n, 3)
+        err = np.linalg.norm(moved - target[:, p, None], axis=-1).max(0)
+        best = int(np.argmin(err))
+        j4[p], w4[p] = inf[subs[best]], w[best]
+    return j4, w4
+
+
 def four_weight_error(model, rest_vertices: torch.Tensor, poses: torch.Tensor) -> np.ndarray:
     """Per-frame largest vertex distance (T,) metres between the model's skinning (all
-    influences) and the 4-influence skinning written to glTF, for poses (T, 31)."""
-    j4, w4 = four_weights(model.skin_joints.cpu().numpy(), model.skin_weights.cpu().numpy())
+    influences) and the 4-influence skinning written to glTF (:func:`fit_four_weights`), for
+    poses (T, 31)."""
+    j4, w4 = fit_four_weights(model, rest_vertices)
     rest = rest_vertices.to(model.template)[None]
     with torch.no_grad():
         out = model.pose_rest(rest, poses.to(model.template), normals=False)
@@ -145,7 +192,7 @@ def skinned_animation(model, actor, poses: torch.Tensor, times: np.ndarray, name
     parents = np.asarray([max(p, 0) for p in sk.JOINT_PARENTS])
     local = np.einsum("tjba,tjbc->tjac", R[:, parents], R)  # R_parent^T R_j
     local[:, 0] = R[:, 0]
-    j4, w4 = four_weights(model.skin_joints.cpu().numpy(), model.skin_weights.cpu().numpy())
+    j4, w4 = fit_four_weights(model, actor.rest_vertices)
     return SkinnedAnimation(name or actor.name, rest[0].double().cpu().numpy(),
                             at_rest.normals[0].double().cpu().numpy(), model.faces.cpu().numpy(), j4, w4,
                             rest_joints[0].double().cpu().numpy(), times - times[0], local,
