@@ -10,9 +10,9 @@ tracked mesh is put in one of :data:`CATEGORIES` by looking at the depth pixel i
 * ``occluded``: the depth is nearer (another body part or an object is in front);
 * ``contradicted``: the depth is farther (the camera sees past where the surface should be).
 
-A joint's region is the vertices it skins (skin weights, summed over the joint and its parent,
-whose bone places it): the weighted fraction of each category is its evidence
-(:func:`region_fractions`). The confidence is a logistic model of those fractions, the frame's
+A joint's evidence is the skin-weighted fraction of each category over two regions: the
+vertices the joint skins and those its parent skins (the bone that places it)
+(:func:`region_weights`, :func:`region_fractions`). The confidence is a logistic model of those fractions, the frame's
 overall fit confidence and the joint's body part (:data:`PARTS`), fitted on the synthetic
 benchmark (``scripts/bench_export.py``) to the event "the joint is within 50 mm of ground
 truth", so it reads as that probability: the coefficients are :data:`COEFFICIENTS`; their
