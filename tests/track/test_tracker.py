@@ -113,6 +113,19 @@ def test_moving_clip_where_doing_nothing_fails(body_model, m1, small_db, camera,
     assert ref["standing"] > 2 * bound and ref["frozen"] > 2 * bound, ref
 
 
+def test_local_optimisation_alone_follows_the_motion(body_model, m1, camera, moving_clip):
+    """Local optimisation only (no database, no refinement iterations): each frame's Gauss-Newton
+    iterations must carry the pose along; without them the pose would stay near the first frame's
+    (54 mm on this clip). The full tracker does not show it: lookups and refinement make up for a
+    local optimisation that does nothing (a mutation with zero local iterations passed every other
+    tracker test)."""
+    cfg = TrackerConfig(refine_iterations=0)
+    tracker = create_tracker("local_only", body_model, m1, None, camera, cfg)
+    errors = [_error_mm(tracker.step(moving_clip.depth[t]), moving_clip.joints[t])
+              for t in range(moving_clip.depth.shape[0])]
+    assert np.mean(errors) < 24.0, errors  # measured 12.2 mm mean (22.9 worst frame)
+
+
 def test_empty_frames_are_lost_and_the_track_recovers(body_model, m1, small_db, camera, clip, empty_room):
     tracker = Tracker(body_model, m1, small_db, camera)
     for t in range(8):
