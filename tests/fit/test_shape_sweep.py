@@ -73,3 +73,33 @@ def test_a_wrong_local_minimum_shows_in_the_residuals(model13, near_camera):
     f = _fit(model13, near_camera, 6, _prior_free(levels))
     assert f["shape_std"] > 1.0 and f["rest_max_mm"] > 5.0, f
     assert f["p97_mm"] > 0.5, f
+
+
+@pytest.mark.slow
+def test_noisy_bodies_distribution(model13):
+    """20 in-span bodies, Kinect v1 noise, the benchmark camera 2.6 m away, default configuration (as
+    ``scripts/bench_shape_sweep.py``'s noisy rows). Measured: pose-compensated v2v median 2.86 mm
+    (std over bodies 0.72 mm, so the standard error of a 20-body median is 1.25 x 0.72 / sqrt(20) =
+    0.20 mm), worst 4.69 mm; raw rest-pose mean error median 10.1 mm (s.e. 1.1 mm). Bounds: medians
+    3 standard errors above the measured ones, the worst fit at 2x."""
+    from torchtrack.evaluate.shape_error import shape_v2v_error
+    from torchtrack.sensor.camera import BENCHMARK_EYE, BENCHMARK_TARGET, camera_preset, look_at
+    from torchtrack.sensor.noise import KinectV1Noise
+
+    from fit_helpers import calibration_poses
+
+    cam = camera_preset("kinect_v1", look_at(BENCHMARK_EYE, BENCHMARK_TARGET))
+    cfg = FitConfig(check=False, segment_kwargs=dict(floor=None))
+    v2v, rest = [], []
+    for seed in range(20):
+        phi = torch.randn(1, 13, generator=torch.Generator().manual_seed(seed))
+        frames = [KinectV1Noise().apply(f, cam, seed=2 * seed + k)
+                  for k, f in enumerate(render_frames(model13, phi, cam, calibration_poses()))]
+        r = fit_shape(frames, cam, ["front", "back"], model=model13, config=cfg)
+        est, gt = model13.rest_vertices(r.shape[None])[0], model13.rest_vertices(phi)[0]
+        e = shape_v2v_error(model13, est, gt)
+        v2v.append(1000 * float(e.mean))
+        rest.append(1000 * float((est - gt).norm(dim=-1)[e.mask].mean()))
+    v2v, rest = torch.tensor(v2v), torch.tensor(rest)
+    assert float(v2v.median()) < 2.86 + 3 * 0.20 and float(v2v.max()) < 2 * 4.69, v2v
+    assert float(rest.median()) < 10.1 + 3 * 1.1, rest
