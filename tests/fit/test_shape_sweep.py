@@ -41,7 +41,7 @@ def _fit(model, camera, seed: int, config: FitConfig) -> dict:
             "p97_mm": r.residual_p97_mm}
 
 
-# Bounds at about 2x the worst measured fit (seed 4: 0.15 std, 1.7 mm rest error, 0.13 mm p97); the
+# Bounds at about 2x the worst correct fit of 50 (0.15 std, 2.0 mm rest error, 0.13 mm p97); the
 # local minima of 66ef95a were 1.3-2.4 std, 10-16 mm and 1.0-10 mm p97, far beyond each.
 SHAPE_STD, REST_MM, P97_MM = 0.3, 3.4, 0.26
 
@@ -55,8 +55,10 @@ def test_in_span_bodies_that_once_failed_are_recovered(model13, near_camera, see
 
 @pytest.mark.slow
 def test_in_span_recovery_rate_over_50_seeds(model13, near_camera):
-    """At most 2 of 50 seeds may miss the bounds. 0 of 15 missed when measured; a failure rate of 15 %
-    would pass this with probability 1.4 % (binomial, n = 50, k <= 2), 10 % with 11 %. And no fit may
+    """At most 2 of 50 seeds may miss the bounds. Measured (``bench_shape_sweep.py``): 1 of 50, seed 49,
+    4.4 std off in component 8 with a residual p97 of 2.7 mm (the other 49: at most 0.15 std, 2.0 mm,
+    0.13 mm). A true miss rate of 2 % passes with probability 92 %; one of 15 % passes with 1.4 %
+    (binomial, n = 50, k <= 2), 10 % with 11 %. And no fit may
     be wrong without the residuals showing it: every fit beyond the rest-error bound has a residual
     p97 above 0.5 mm (four times the worst correct fit), so ``residual_p97_mm`` flags it."""
     fits = [_fit(model13, near_camera, s, _prior_free()) for s in range(50)]
