@@ -516,18 +516,21 @@ class BatchTracker:
         for i, b in enumerate(run):
             score = float(scores[row[b]]) if b in row else float("nan")
             results[b] = self._result(b, obs[b], smooth[i], joints[i], None if verts is None else verts[i],
-                                      kinds.get(b, "lost"), score, b in row)
+                                      kinds.get(b, "lost"), score, b in row, state_pose=q[i])
         clock.lap("output")
         timings = clock.timings()
         return [None if r is None else replace(r, timings=timings) for r in results]
 
-    def _result(self, b, ob, pose, joints_m, verts_m, source, score, tracked) -> TrackResult:
-        """Update stream b's state and build its result from its model-space pose (31,),
-        joints (J, 3) and vertices (P, 3) or None."""
+    def _result(self, b, ob, pose, joints_m, verts_m, source, score, tracked,
+                state_pose: torch.Tensor | None = None) -> TrackResult:
+        """Update stream b's state and build its result from its model-space output pose (31,)
+        (smoothed when smoothing is on), joints (J, 3) and vertices (P, 3) or None; the stream
+        tracks on from ``state_pose`` (31,), the unfiltered pose (default: ``pose``)."""
         cfg, s = self.config, self.streams[b]
         lost = not tracked
         if tracked:
-            s.before, s.pose = (s.pose if source == "local" else None), pose.detach().clone()
+            tracked_pose = pose if state_pose is None else state_pose
+            s.before, s.pose = (s.pose if source == "local" else None), tracked_pose.detach().clone()
             s.bad = s.bad + 1 if score > cfg.lost_score else 0
             if s.bad == 0:
                 lvl = s.score_level
