@@ -12,11 +12,36 @@ EXPECTED_FILES = ["summary.md", "summary.json", "calibration_front.png", "calibr
                   "overlay_strip.png", "surface_error_curves.png", "joint_error_curves.png"]
 
 
+def _has_rerun() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("rerun") is not None
+
+
 @pytest.fixture(scope="module")
 def demo_report(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")
-    assert main(["demo", "--quick", "--out", str(out)]) == 0
+    extra = ["--rerun", str(out / "track.rrd")] if _has_rerun() else []
+    assert main(["demo", "--quick", "--out", str(out), *extra]) == 0
     return out
+
+
+def test_demo_rerun_recording_verifies(demo_report):
+    """`demo --rerun` writes the personalised track as an .rrd that `rerun rrd verify` accepts."""
+    import os
+    import shutil
+    import subprocess
+
+    exe = shutil.which("rerun")
+    if not _has_rerun() or exe is None:
+        pytest.skip("the viewer extra (rerun-sdk) is not installed")
+    path = demo_report / "track.rrd"
+    env = dict(os.environ, RERUN_ANALYTICS="0")
+    v = subprocess.run([exe, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120, env=env)
+    assert v.returncode == 0 and "verified without error" in v.stderr + v.stdout, v.stderr
+    stats = subprocess.run([exe, "rrd", "stats", str(path)], capture_output=True, text=True, timeout=120, env=env)
+    for entity in ("/world/camera/depth", "/world/cloud", "/world/skeleton/joints", "/tracking/confidence"):
+        assert f"{entity}:" in stats.stdout, entity
 
 
 def test_demo_writes_every_file(demo_report):

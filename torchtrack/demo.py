@@ -71,8 +71,10 @@ class _Clip:
     fps: float
 
 
-def run_demo(out: str | Path, quick: bool = False, seed: int = 0, device: str = "cpu") -> DemoReport:
-    """Run the demo into folder ``out``; ``quick`` shortens every stage (used by the tests)."""
+def run_demo(out: str | Path, quick: bool = False, seed: int = 0, device: str = "cpu",
+             rerun: str | Path | None = None, rerun_spawn: bool = False) -> DemoReport:
+    """Run the demo into folder ``out``; ``quick`` shortens every stage (used by the tests);
+    ``rerun`` (an .rrd path) and/or ``rerun_spawn`` also log the personalised track to Rerun."""
     cfg = DemoConfig.quick() if quick else DemoConfig()
     report = DemoReport(Path(out))
     report.out.mkdir(parents=True, exist_ok=True)
@@ -85,6 +87,8 @@ def run_demo(out: str | Path, quick: bool = False, seed: int = 0, device: str = 
     databases = _database_stage(report, model, fitted, cfg, seed, device)
     clip = _clip_stage(model, actor, camera, cfg, seed)
     tracks = _track_stage(report, model, fitted, databases, camera, clip)
+    if rerun is not None or rerun_spawn:
+        _rerun_stage(report, model, camera, clip, tracks["ours"], rerun, rerun_spawn)
     _evaluate_stage(report, model, actor, camera, clip, tracks, cfg)
     report.numbers["demo_time_s"] = time.perf_counter() - t0
     report.lines.append(f"- Whole demo: {report.numbers['demo_time_s']:.1f} s with {torch.get_num_threads()} "
@@ -157,6 +161,19 @@ def _track_stage(report: DemoReport, model, fitted: Actor, databases: dict, came
         report.numbers[f"{name}_fps"] = len(results) / (time.perf_counter() - t)
         tracks[name] = results
     return tracks
+
+
+def _rerun_stage(report: DemoReport, model, camera, clip: _Clip, results, path, spawn: bool) -> None:
+    """The personalised track (depth, cloud, skeleton, mesh, confidence) as a Rerun recording."""
+    from .body import skeleton as sk
+    from .viz import RerunLogger
+
+    bones = [(j, p) for j, p in enumerate(sk.JOINT_PARENTS) if p >= 0]
+    with RerunLogger(camera, model.faces, bones, path=path, spawn=spawn) as viz:
+        for k, (depth, result) in enumerate(zip(clip.depth, results)):
+            viz.log_frame(k, k / clip.fps, depth, result)
+    if path is not None:
+        report.lines.append(f"- Rerun recording of the personalised track: `{path}` (open it with `rerun {path}`).")
 
 
 def _evaluate_stage(report: DemoReport, model, actor: Actor, camera, clip: _Clip, tracks: dict,
