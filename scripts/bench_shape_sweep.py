@@ -37,6 +37,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from torchtrack.sensor.segment import SegmentConfig  # noqa: E402
 from torchtrack.bench_report import print_table, write_json  # noqa: E402
 from torchtrack.body import BodyModel, poses  # noqa: E402
 from torchtrack.evaluate.shape_error import model_head_mask, shape_v2v_error  # noqa: E402
@@ -52,7 +53,7 @@ NEAR_EYE, NEAR_TARGET = (0.0, -2.2, 0.8), (0.0, 0.0, 0.85)  # as tests/fit/fit_h
 
 
 def configs() -> dict[str, FitConfig]:
-    base = FitConfig(check=False, segment_kwargs=dict(floor=None))
+    base = FitConfig(check=False, segment=SegmentConfig(floor=None))
     free = dataclasses.replace(base, pose_prior=0.0, solver=dataclasses.replace(base.solver, shape_prior=1e-9))
     return {"default": base, "prior-free": free}
 

@@ -5,6 +5,7 @@ import dataclasses
 import pytest
 import torch
 
+from torchtrack.sensor.segment import SegmentConfig
 from torchtrack.body import BodyModel
 from torchtrack.sensor.camera import camera_preset, look_at
 
@@ -37,7 +38,7 @@ def span_case(model13, near_camera):
     frames = render_frames(model13, phi, near_camera)
     base = FitConfig()
     # noise-free data: no pose prior, a negligible shape prior, no floor in the scene
-    config = dataclasses.replace(base, check=False, pose_prior=0.0, segment_kwargs=dict(floor=None),
+    config = dataclasses.replace(base, check=False, pose_prior=0.0, segment=SegmentConfig(floor=None),
                                  solver=dataclasses.replace(base.solver, shape_prior=1e-9))
     try:
         result = fit_shape(frames, near_camera, ["front", "back"], model=model13, config=config)

@@ -5,6 +5,7 @@ import dataclasses
 import pytest
 import torch
 
+from torchtrack.sensor.segment import SegmentConfig
 from torchtrack.fit import FitConfig, fit_shape
 from torchtrack.sensor.camera import camera_preset, look_at
 
@@ -36,7 +37,7 @@ def _fit_error(model, rest, verts, camera) -> tuple[float, object]:
     frames = [KinectV1Noise().apply(render_depth(v, model.faces, camera).depth, camera, seed=k)
               for k, v in enumerate(verts)]
     base = FitConfig()
-    config = dataclasses.replace(base, check=False, segment_kwargs=dict(floor=None))
+    config = dataclasses.replace(base, check=False, segment=SegmentConfig(floor=None))
     r = fit_shape(frames, camera, ["front", "back"], model=model, config=config)
     est = model.rest_vertices(r.shape[None])[0]
     return float(shape_v2v_error(model, est, rest).mean), r

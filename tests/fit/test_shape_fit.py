@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from torchtrack.sensor.segment import SegmentConfig
 from torchtrack.body import Actor
 from torchtrack.errors import TorchtrackError
 from torchtrack.fit import DEFAULT_LEVELS, FitConfig, Level, fit_shape
@@ -70,7 +71,7 @@ def test_point_cloud_input_matches_depth_input(span_case, model13, near_camera):
     cfg = FitConfig(check=False, pose_prior=0.0, levels=QUICK)
     a = fit_shape(clouds, near_camera, ["front", "back"], model=model13, config=cfg)
     b = fit_shape(frames, near_camera, ["front", "back"], model=model13,
-                  config=dataclasses.replace(cfg, segment_kwargs=dict(floor=None)))
+                  config=dataclasses.replace(cfg, segment=SegmentConfig(floor=None)))
     assert a.clouds[0].pixels is None and b.clouds[0].pixels is not None
     assert torch.allclose(a.shape, b.shape, atol=1e-4)
     assert a.residual_p97_mm < 3.0  # only the coarse levels ran
@@ -83,7 +84,7 @@ def test_view_is_guessed(model13, near_camera, view):
     phi = torch.randn(1, 13, generator=torch.Generator().manual_seed(9))
     k = ("front", "back").index(view)
     frame = render_frames(model13, phi, near_camera, calibration_poses()[k:k + 1])
-    cfg = FitConfig(check=False, levels=QUICK[:1], segment_kwargs=dict(floor=None))
+    cfg = FitConfig(check=False, levels=QUICK[:1], segment=SegmentConfig(floor=None))
     r = fit_shape(frame, near_camera, None, model=model13, config=cfg)
     assert r.views[0][0] == view
     true_yaw = float(calibration_poses()[k, 3])
@@ -113,7 +114,7 @@ def test_a_box_is_not_a_person(model13, near_camera):
     box.apply_translation((0, 0, 0.85))
     depth = render_depth(torch.tensor(box.vertices, dtype=torch.float32), torch.tensor(box.faces),
                          near_camera).depth
-    cfg = FitConfig(levels=QUICK, segment_kwargs=dict(floor=None))
+    cfg = FitConfig(levels=QUICK, segment=SegmentConfig(floor=None))
     with pytest.raises(TorchtrackError, match="does not explain the depth data|implausible|lie within"):
         fit_shape([depth, depth], near_camera, ["front", "back"], model=model13, config=cfg)
 

@@ -22,6 +22,7 @@ import dataclasses
 import pytest
 import torch
 
+from torchtrack.sensor.segment import SegmentConfig
 from torchtrack.fit import DEFAULT_LEVELS, FitConfig, fit_shape
 
 from fit_helpers import render_frames
@@ -29,7 +30,7 @@ from fit_helpers import render_frames
 
 def _prior_free(levels=DEFAULT_LEVELS) -> FitConfig:
     base = FitConfig()
-    return dataclasses.replace(base, check=False, pose_prior=0.0, segment_kwargs=dict(floor=None), levels=levels,
+    return dataclasses.replace(base, check=False, pose_prior=0.0, segment=SegmentConfig(floor=None), levels=levels,
                                solver=dataclasses.replace(base.solver, shape_prior=1e-9))
 
 
@@ -91,7 +92,7 @@ def test_noisy_bodies_distribution(model13):
     from fit_helpers import calibration_poses
 
     cam = camera_preset("kinect_v1", look_at(BENCHMARK_EYE, BENCHMARK_TARGET))
-    cfg = FitConfig(check=False, segment_kwargs=dict(floor=None))
+    cfg = FitConfig(check=False, segment=SegmentConfig(floor=None))
     v2v, rest = [], []
     for seed in range(20):
         phi = torch.randn(1, 13, generator=torch.Generator().manual_seed(seed))

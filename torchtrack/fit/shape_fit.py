@@ -43,6 +43,7 @@ from ..body import Actor, BodyModel, poses as named_poses, skeleton as sk
 from ..errors import TorchtrackError
 from ..runtime import torch_threads
 from ..sensor.camera import PinholeCamera, look_at
+from ..sensor.segment import SegmentConfig
 from .correspondences import (CloudIndex, DepthRange, Pairs, cloud_to_mesh, concat_pairs, find_pairs,
                               observed_vertices, pixel_faces, plane_pairs, vertex_face_table, visible_surface)
 from .solver import BodyState, SolverSettings, lm_solve, pose_gauss_newton, posed
@@ -106,7 +107,9 @@ class FitConfig:
     min_facing_cos: float = 0.0
     visibility_max_width: int | None = None
     min_points: int = 300
-    segment_kwargs: dict = field(default_factory=dict)
+    #: the segmentation of depth frames (None: the defaults, without a floor when the camera
+    #: has no extrinsics, i.e. no floor was found for it)
+    segment: SegmentConfig | None = None
     guess_level: Level = Level(300, 600, 3, 4, 0.30)
     shape_tol: float = 0.03
     pose_tol: float = 3e-3
@@ -204,7 +207,7 @@ def level_camera(camera: PinholeCamera) -> PinholeCamera:
     return camera.with_extrinsics(look_at((0.0, 0.0, 0.0), (0.0, 1.0, 0.0)))
 
 
-def frame_cloud(frame, camera: PinholeCamera | None, index: int = 0, segment_kwargs: dict | None = None,
+def frame_cloud(frame, camera: PinholeCamera | None, index: int = 0, segment: SegmentConfig | None = None,
                 min_points: int = 300) -> FrameCloud:
     """A depth frame (H, W) metres or a cloud (N, 3) -> :class:`FrameCloud` (world frame).
 
@@ -224,12 +227,11 @@ def frame_cloud(frame, camera: PinholeCamera | None, index: int = 0, segment_kwa
         if tuple(t.shape) != camera.shape:
             raise TorchtrackError(f"frame {index}: depth image is {t.shape[1]}x{t.shape[0]} (WxH) but the "
                                   f"camera is {camera.width}x{camera.height}")
-        from ..sensor.segment import SegmentConfig, segment_foreground
+        from ..sensor.segment import segment_foreground
 
-        kw = dict(segment_kwargs or {})
-        if not camera.has_extrinsics:  # no floor was found for this camera (fit_shape looked): assume none
-            kw.setdefault("floor", None)
-        seg_cfg = SegmentConfig(**kw)
+        seg_cfg = segment
+        if seg_cfg is None:  # without extrinsics no floor was found for this camera (fit_shape looked)
+            seg_cfg = SegmentConfig() if camera.has_extrinsics else SegmentConfig(floor=None)
         seg = segment_foreground(t.to(torch.float32), camera, seg_cfg)
         if not seg.person_found:
             raise TorchtrackError(f"frame {index}: {seg.reason}; is anybody in view?")
@@ -565,7 +567,7 @@ def _fit_shape(frames, camera, views, model, config, initial_shape, progress) ->
         raise TorchtrackError(f"the body model has {model.num_components} components, "
                               f"{config.num_components} requested")
     cams = _cameras_with_floor(frames, cams)
-    clouds = [frame_cloud(f, c, k, config.segment_kwargs, config.min_points)
+    clouds = [frame_cloud(f, c, k, config.segment, config.min_points)
               for k, (f, c) in enumerate(zip(frames, cams))]
     clouds = [replace(c, points=c.points.to(model.template)) for c in clouds]  # model's device and dtype
     table = vertex_face_table(model.faces, model.num_vertices)
