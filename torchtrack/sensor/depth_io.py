@@ -86,20 +86,25 @@ class Frame(NamedTuple):
     depth: torch.Tensor
 
 
+GROUND_TRUTH_KEYS = ("pose", "joints", "rest_vertices", "shape", "rotations")
+
+
 @dataclass(frozen=True)
 class GroundTruth:
-    """Optional per-sequence truth: pose (T, 31), joints (T, 51, 3), rest_vertices (P, 3), shape (S,)."""
+    """Optional per-sequence truth: pose (T, 31), joints (T, 51, 3), rest_vertices (P, 3), shape (S,),
+    rotations (T, 51, 3, 3) global joint rotations (world from local)."""
 
     pose: np.ndarray | None = None
     joints: np.ndarray | None = None
     rest_vertices: np.ndarray | None = None
     shape: np.ndarray | None = None
+    rotations: np.ndarray | None = None
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {k: np.asarray(v, dtype=np.float32) for k, v in self.__dict__.items() if v is not None}
 
     def check(self, num_frames: int, source: str | Path) -> None:
-        expect = {"pose": (num_frames, 31), "joints": (num_frames, 51, 3)}
+        expect = {"pose": (num_frames, 31), "joints": (num_frames, 51, 3), "rotations": (num_frames, 51, 3, 3)}
         for key, shape in expect.items():
             a = getattr(self, key)
             if a is not None and tuple(a.shape) != shape:
@@ -385,7 +390,7 @@ class Sequence(DepthSequence):
         if not self._gt_path.exists():
             return None
         arrays = load_npz_checked(self._gt_path, what="ground truth")
-        gt = GroundTruth(**{k: arrays[k] for k in ("pose", "joints", "rest_vertices", "shape") if k in arrays})
+        gt = GroundTruth(**{k: arrays[k] for k in GROUND_TRUTH_KEYS if k in arrays})
         gt.check(len(self), self._gt_path)
         return gt
 

@@ -46,7 +46,7 @@ from ..body import poses as named_poses
 from ..errors import TorchtrackError
 from ..io_utils import atomic_write_text, load_npz_checked
 from ..sensor.camera import BENCHMARK_EYE, BENCHMARK_TARGET, PinholeCamera, camera_preset, look_at
-from ..sensor.depth_io import GroundTruth, SequenceWriter
+from ..sensor.depth_io import GROUND_TRUTH_KEYS, GroundTruth, SequenceWriter
 from ..sensor.noise import KinectV1Noise
 from ..sensor.scene import Plane, SceneRender, floor_plane, render_scene, wall_plane
 from .motions import Motion, ground_poses, posed_joints
@@ -68,11 +68,8 @@ def scene_planes(floor: bool = False, wall: bool = False, wall_y: float = 1.0) -
     return tuple(p for p, on in ((floor_plane(0.0), floor), (wall_plane(wall_y), wall)) if on)
 
 
-@dataclass(frozen=True)
-class SynthGroundTruth(GroundTruth):
-    """The sequence format's ground truth plus global joint rotations (T, 51, 3, 3)."""
-
-    rotations: np.ndarray | None = None
+#: the sequence format's ground truth (rotations included); the name is kept for existing callers
+SynthGroundTruth = GroundTruth
 
 
 class SeatBox(NamedTuple):
@@ -204,22 +201,22 @@ def render_clip(model, actor: Actor, poses: torch.Tensor, camera: PinholeCamera,
     return ClipRender(torch.cat([p[1] for p in parts]), torch.cat([p[2] for p in parts]))
 
 
-def ground_truth(model, actor: Actor, poses: torch.Tensor) -> SynthGroundTruth:
+def ground_truth(model, actor: Actor, poses: torch.Tensor) -> GroundTruth:
     """Ground truth of poses (T, 31): joints (T, 51, 3), rotations (T, 51, 3, 3), rest vertices, shape."""
     with torch.no_grad():
         joints, rots = posed_joints(model, actor.rest_vertices, poses)
     np32 = lambda t: t.detach().cpu().float().numpy()
-    return SynthGroundTruth(pose=np32(poses), joints=np32(joints), rest_vertices=np32(actor.rest_vertices),
+    return GroundTruth(pose=np32(poses), joints=np32(joints), rest_vertices=np32(actor.rest_vertices),
                             shape=None if actor.shape is None else np32(actor.shape), rotations=np32(rots))
 
 
-def load_ground_truth(path: str | Path) -> SynthGroundTruth:
+def load_ground_truth(path: str | Path) -> GroundTruth:
     """Read a sequence's ``ground_truth.npz`` (the folder or the file), rotations included when present."""
     path = Path(path)
     if path.is_dir():
         path = path / "ground_truth.npz"
     a = load_npz_checked(path, {"pose": 2}, what="ground truth")
-    gt = SynthGroundTruth(**{k: a[k] for k in ("pose", "joints", "rest_vertices", "shape", "rotations") if k in a})
+    gt = GroundTruth(**{k: a[k] for k in GROUND_TRUTH_KEYS if k in a})
     gt.check(len(gt.pose), path)
     if gt.rotations is not None and gt.rotations.shape != (len(gt.pose), 51, 3, 3):
         raise TorchtrackError(f"{path}: rotations have shape {gt.rotations.shape}, expected (T, 51, 3, 3)")
