@@ -214,7 +214,7 @@ def test_clip_info_extras(cache):
     bm.run_benchmark({"x": factory}, config=cfg, cache_dir=cache, progress=False)
     assert set(seen["db"]) == set(bm.DIFFICULTIES)
     take1 = seen["db"]["D1"].poses
-    assert take1.shape[1] == 31 and not torch.allclose(take1[:30], seen["gt"].poses)
+    assert take1.shape[1] == 31 and not torch.allclose(take1[:30], seen["gt"].pose)
     calib = seen["calib"]
     assert calib.shape == (2, 240, 320)
     centre = calib[:, 100:140, 150:170]

@@ -143,11 +143,12 @@ class FrameResult(NamedTuple):
     T_cam_from_world: torch.Tensor | None = None
 
 
-class GroundTruth(NamedTuple):
-    """A clip's truth: poses (T, 31), joints (T, 51, 3), joint rotations (T, 51, 3, 3)
-    world-from-local, motion labels (T,)."""
+class ClipTruth(NamedTuple):
+    """A benchmark clip's truth in memory (torch, the fields named as in the sequence format's
+    :class:`torchtrack.sensor.depth_io.GroundTruth`): pose (T, 31), joints (T, 51, 3), joint
+    rotations (T, 51, 3, 3) world-from-local, and the motion labels (T,)."""
 
-    poses: torch.Tensor
+    pose: torch.Tensor
     joints: torch.Tensor
     rotations: torch.Tensor
     labels: tuple[str, ...]
@@ -168,7 +169,7 @@ class ClipInfo:
     camera: PinholeCamera
     fps: float
     num_frames: int
-    ground_truth: GroundTruth
+    ground_truth: ClipTruth
     background: torch.Tensor
     model: BodyModel
     config: BenchmarkConfig
@@ -348,12 +349,12 @@ def get_clip(model: BodyModel, actor: Actor, difficulty: str, cfg: BenchmarkConf
 
 
 def ground_truth(model: BodyModel, actor: Actor, poses: torch.Tensor, labels: Sequence[str],
-                 chunk: int = 256) -> GroundTruth:
+                 chunk: int = 256) -> ClipTruth:
     """Joints (T, 51, 3) and joint rotations (T, 51, 3, 3) of the actor posed by poses (T, 31)
     (:func:`torchtrack.synth.motions.posed_joints`, as ``synth.dataset``'s ground truth)."""
     with torch.no_grad():
         joints, rots = posed_joints(model, actor.rest_vertices, poses, chunk)
-    return GroundTruth(poses, joints, rots, tuple(labels))
+    return ClipTruth(poses, joints, rots, tuple(labels))
 
 
 def calibration_depth(model: BodyModel, actor: Actor, camera: PinholeCamera, cfg: BenchmarkConfig) -> torch.Tensor:

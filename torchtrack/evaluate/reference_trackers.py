@@ -24,13 +24,13 @@ from ..body import poses as named_poses
 from ..sensor.camera import PinholeCamera
 from ..sensor.noise import KinectV1Noise
 from ..sensor.render import render_depth
-from .benchmark import ClipInfo, FrameResult, GroundTruth
+from .benchmark import ClipInfo, FrameResult, ClipTruth
 
 
 class OracleTracker:
     """Replays the ground truth: frame t returns pose (31,) and joints (51, 3) of frame t, vertices None."""
 
-    def __init__(self, ground_truth: GroundTruth, camera: PinholeCamera | None = None):
+    def __init__(self, ground_truth: ClipTruth, camera: PinholeCamera | None = None):
         self.ground_truth, self.true_camera = ground_truth, camera
         self.frame = 0
         self.actor: Actor | None = None
@@ -39,10 +39,10 @@ class OracleTracker:
         self.frame, self.actor = 0, actor
 
     def step(self, depth: torch.Tensor) -> FrameResult:
-        t = min(self.frame, self.ground_truth.poses.shape[0] - 1)
+        t = min(self.frame, self.ground_truth.pose.shape[0] - 1)
         self.frame += 1
         T = None if self.true_camera is None else self.true_camera.T_cam_from_world
-        return FrameResult(self.ground_truth.poses[t], self.ground_truth.joints[t], None, T)
+        return FrameResult(self.ground_truth.pose[t], self.ground_truth.joints[t], None, T)
 
 
 class TrivialTracker:
