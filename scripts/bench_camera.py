@@ -34,11 +34,15 @@ from torchtrack.track.builders import tracker_builder  # noqa: E402
 from torchtrack.track.tracker import TrackerConfig  # noqa: E402
 
 
-def run_condition(cfg: BenchmarkConfig, db_size: int, cache: str, free_space_weight: float | None = None) -> dict:
+def run_condition(cfg: BenchmarkConfig, db_size: int, cache: str, free_space_weight: float | None = None,
+                  local_free_space_weight: float | None = None) -> dict:
     t0 = time.perf_counter()
     tc = TrackerConfig()
     if free_space_weight is not None:
         tc = dataclasses.replace(tc, fusion=dataclasses.replace(tc.fusion, free_space_weight=free_space_weight))
+    if local_free_space_weight is not None:
+        tc = dataclasses.replace(tc, local=dataclasses.replace(
+            tc.local, free_space=dataclasses.replace(tc.local.free_space, weight=local_free_space_weight)))
     bench = run_benchmark({"ours": tracker_builder("personalised", db_size=db_size, config=tc)}, config=cfg,
                           cache_dir=cache, progress=False)
     res = bench.results
@@ -65,6 +69,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--cache", default=".cache/benchmark")
     ap.add_argument("--free-space-weight", type=float, default=None, help="tracker free-space weight (A/B)")
+    ap.add_argument("--local-free-space-weight", type=float, default=None,
+                    help="weight of the local optimisation's free-space term (A/B)")
     ap.add_argument("--conditions", nargs="+", default=["known", "unknown"], choices=["known", "unknown"])
     ap.add_argument("--out", default=None, help="JSON path (default bench/camera.json)")
     args = ap.parse_args()
@@ -75,7 +81,8 @@ def main() -> None:
                                preset=args.preset, surface_every=args.surface_every, view=view, image_clips=0)
         for known in [c == "known" for c in args.conditions]:
             row = run_condition(dataclasses.replace(base, camera_known=known), args.db_size, args.cache,
-                                args.free_space_weight)
+                                args.free_space_weight,
+                                args.local_free_space_weight)
             rows.append(row)
             print(f"{view:9s} camera {row['camera']:7s}: joints {row['joint_mm']:.1f} mm "
                   f"(plain {row['joint_plain_mm']:.1f}), surface {row['surface_mm']:.1f} mm, "
