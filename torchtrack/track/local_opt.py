@@ -62,7 +62,7 @@ from ..body import kinematics as kin
 from ..body import skeleton as sk
 from ..fit.correspondences import CloudIndex, DepthRange, in_view
 from ..fit.energy import TAU, robust_cost, robust_weights
-from ..sensor.camera import PinholeCamera
+from ..sensor.camera import PinholeCamera, Projection
 from .free_space import FreeSpaceConfig, free_space_energy, free_space_pairs, free_space_system
 
 __all__ = [
@@ -186,6 +186,29 @@ class Observation:
     depth_range: DepthRange = field(default_factory=_SEGMENTATION_RANGE)
     raw_depth: torch.Tensor | None = None
     background_px: torch.Tensor | None = None
+    #: cached model -> camera affine maps {(dtype, device): (A (3, 3), b (3,), f (2,), c (2,))}
+    _projector: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def project(self, vertices: torch.Tensor) -> Projection:
+        """Model-space points (..., 3) -> the camera's Projection (pixels (..., 2), depth (...)):
+        ``space.to_world`` then ``camera.project`` folded into one affine map (cached per dtype
+        and device), x_cam = A x_model + b, with A = R diag(1 / s) and b = R o (1 - 1 / s) + t."""
+        key = (vertices.dtype, vertices.device)
+        maps = self._projector.get(key)
+        if maps is None:
+            T = self.camera.T_cam_from_world.to(torch.float64)
+            o, s = self.space.origin.detach().cpu().double(), self.space.scale.detach().cpu().double()
+            R = T[:3, :3]
+            A = R / s[None, :]
+            b = R @ (o * (1 - 1 / s)) + T[:3, 3]
+            f = torch.tensor([self.camera.fx, self.camera.fy], dtype=torch.float64)
+            c = torch.tensor([self.camera.cx, self.camera.cy], dtype=torch.float64)
+            maps = tuple(x.to(device=vertices.device, dtype=vertices.dtype) for x in (A.T.contiguous(), b, f, c))
+            self._projector[key] = maps
+        At, b, f, c = maps
+        pc = vertices @ At + b
+        z = pc[..., 2]
+        return Projection(pc[..., :2] / z[..., None] * f + c, z)
 
 
 def point_spacing(points: torch.Tensor, index: CloudIndex | None = None, sample: int = 64) -> float:
@@ -296,28 +319,31 @@ def in_view_mask(vertices: torch.Tensor, obs: Observation, margin_px: float = 0.
     """Vertices (..., M) bool (model space (..., M, 3)) inside the volume the stream's camera
     observes: ``margin_px`` pixels inside the image, ``range_margin`` metres inside the
     depth range (see :func:`torchtrack.fit.correspondences.in_view`)."""
-    proj = obs.camera.project(obs.space.to_world(vertices))
-    return in_view(proj, obs.camera, border_px=margin_px, depth_range=obs.depth_range, range_margin=range_margin)
+    return in_view(obs.project(vertices), obs.camera, border_px=margin_px, depth_range=obs.depth_range,
+                   range_margin=range_margin)
 
 
 def visible_mask(vertices: torch.Tensor, normals: torch.Tensor, obs: Observation, tol: float,
-                 occlusion: bool = True) -> torch.Tensor:
+                 occlusion: bool = True, proj: Projection | None = None) -> torch.Tensor:
     """Visible tracking vertices (..., M) bool of one stream: facing the camera, inside the image
     and the depth range (a part beyond the image border or the range limits is not observed,
     so it must not be pulled into view) and not hidden behind the observed surface by more
     than ``tol`` (vertices, normals (..., M, 3) model space). ``occlusion=False`` skips the
-    hidden test."""
+    hidden test; ``proj``: ``obs.project(vertices)`` when the caller has it."""
     facing = ((vertices - obs.camera_position.to(vertices)) * normals).sum(-1) < 0
-    proj = obs.camera.project(obs.space.to_world(vertices))
-    uv = proj.pixels.round().long()
-    H, W = obs.depth.shape
-    u, v = uv[..., 0], uv[..., 1]
+    proj = obs.project(vertices) if proj is None else proj
     inside = in_view(proj, obs.camera, depth_range=obs.depth_range)
-    seen = obs.depth.to(vertices)[v.clamp(0, H - 1), u.clamp(0, W - 1)]
     if not occlusion:
         return facing & inside
-    hidden = (seen > 0) & (seen < proj.depth - tol)
-    return facing & inside & ~hidden
+    return facing & inside & ~_hidden(proj, obs, tol)
+
+
+def _hidden(proj: Projection, obs: Observation, tol: float) -> torch.Tensor:
+    """Projected points (...) bool behind the observed (segmented) surface by more than ``tol``."""
+    H, W = obs.depth.shape
+    uv = proj.pixels.round().long()
+    seen = obs.depth.to(proj.depth)[uv[..., 1].clamp(0, H - 1), uv[..., 0].clamp(0, W - 1)]
+    return (seen > 0) & (seen < proj.depth - tol)
 
 
 class PairBatch(NamedTuple):
@@ -377,9 +403,8 @@ def make_pairs(posed: Posed, observations: Sequence[Observation], cfg: LocalOptC
     v = posed.vertices.detach()
     dev, dt = v.device, v.dtype
     B, n_c = v.shape[0], cfg.num_cloud
-    vis = torch.stack([visible_mask(v[b], posed.normals[b], o, cfg.occlusion_tol) for b, o in enumerate(observations)])
-    observed = torch.stack([in_view_mask(v[b], o, cfg.border_margin_px, cfg.range_margin)
-                            for b, o in enumerate(observations)])
+    vis, observed, cand = zip(*(_stream_masks(v[b], posed.normals[b], o, cfg) for b, o in enumerate(observations)))
+    vis, cand = torch.stack(vis), torch.stack(cand)
     mesh = [_mesh_to_cloud(v[b], vis[b] & observed[b], o, cfg) for b, o in enumerate(observations)]
     vm, tm, dm = (torch.stack(t).to(dev) for t in zip(*mesh))
     pts = torch.zeros(B, n_c, 3, dtype=dt, device=dev)
@@ -388,10 +413,6 @@ def make_pairs(posed: Posed, observations: Sequence[Observation], cfg: LocalOptC
         ci = _sample(len(o.index), n_c, o.generator)
         pts[b, :ci.numel()] = o.points[ci].to(pts)
         have[b, :ci.numel()] = True
-    cand = vis
-    if cfg.cloud_to_hidden:
-        cand = torch.stack([visible_mask(v[b], posed.normals[b], o, cfg.occlusion_tol, occlusion=False)
-                            for b, o in enumerate(observations)])
     vc = nearest_rows(pts, v, cand)  # (B, n_c)
     dc = (pts - _gather(v, vc)).norm(dim=-1)
     dc = torch.where(have & cand.any(1, keepdim=True), dc, torch.full_like(dc, float("inf")))
@@ -400,6 +421,19 @@ def make_pairs(posed: Posed, observations: Sequence[Observation], cfg: LocalOptC
     w_c = ok_c.to(dt) * cfg.cloud_weight / ok_c.sum(1, keepdim=True).clamp_min(1)
     dist = torch.cat([dm, dc], 1)
     return PairBatch(torch.cat([vm, vc], 1), torch.cat([tm, pts], 1), dist > cfg.tau, torch.cat([w_m, w_c], 1))
+
+
+def _stream_masks(v: torch.Tensor, normals: torch.Tensor, obs: Observation, cfg: LocalOptConfig):
+    """One stream's tracking vertices v (M, 3), normals (M, 3) from one projection: visible (M,)
+    bool (:func:`visible_mask`), observed (M,) bool (inside the margins, :func:`in_view_mask`)
+    and the cloud -> mesh candidates (M,) bool (the visible ones, or with ``cloud_to_hidden``
+    those visible but for the occlusion test)."""
+    proj = obs.project(v)
+    seen = visible_mask(v, normals, obs, cfg.occlusion_tol, occlusion=False, proj=proj)
+    vis = seen & ~_hidden(proj, obs, cfg.occlusion_tol)
+    observed = in_view(proj, obs.camera, border_px=cfg.border_margin_px, depth_range=obs.depth_range,
+                       range_margin=cfg.range_margin)
+    return vis, observed, seen if cfg.cloud_to_hidden else vis
 
 
 def _gather(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:

@@ -203,8 +203,9 @@ class BatchTracker:
         depths = list(depths)
         if len(depths) != self.num_streams:
             raise TorchtrackError(f"{len(depths)} depth frames for {self.num_streams} streams")
-        with torch_threads(self.config.threads), torch.no_grad():
-            return self._step(depths)  # type: ignore[return-value]
+        with torch_threads(self.config.threads), torch.inference_mode():
+            results = self._step(depths)
+        return [_plain_tensors(r) for r in results]  # type: ignore[misc]
 
     def _step(self, depths: list, only: Sequence[int] | None = None) -> list[TrackResult | None]:
         """One frame for every stream, or only for streams ``only`` (the others keep their state
@@ -555,6 +556,14 @@ class BatchTracker:
             s.held = res
         s.frame += 1
         return res
+
+
+def _plain_tensors(result: TrackResult) -> TrackResult:
+    """``result`` with its tensors copied out of inference mode (the tracker runs in
+    ``torch.inference_mode``, a fifth cheaper per operation than ``no_grad``; its own tensors
+    could not be changed in place or saved for backward by the caller)."""
+    return replace(result, **{f: getattr(result, f).clone() for f in ("pose", "joints", "vertices", "T_cam_from_world")
+                              if isinstance(getattr(result, f), torch.Tensor)})
 
 
 def _check_database(database, actor: Actor) -> None:
