@@ -91,6 +91,11 @@ class PinholeCamera:
         if self.width <= 0 or self.height <= 0:
             raise TorchtrackError(f"camera image size must be positive, got {self.width}x{self.height}")
         object.__setattr__(self, "T_cam_from_world", _as_transform(self.T_cam_from_world))
+        R, t = self.T_cam_from_world[:3, :3], self.T_cam_from_world[:3, 3]
+        inverse = torch.eye(4, dtype=torch.float64)
+        inverse[:3, :3] = R.T
+        inverse[:3, 3] = -R.T @ t
+        object.__setattr__(self, "_world_from_cam", inverse)  # the tracker asks for it every frame
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, PinholeCamera):
@@ -112,17 +117,13 @@ class PinholeCamera:
 
     @property
     def T_world_from_cam(self) -> torch.Tensor:
-        """Inverse extrinsics (4, 4), float64."""
-        R, t = self.T_cam_from_world[:3, :3], self.T_cam_from_world[:3, 3]
-        out = torch.eye(4, dtype=torch.float64)
-        out[:3, :3] = R.T
-        out[:3, 3] = -R.T @ t
-        return out
+        """Inverse extrinsics (4, 4), float64 (a copy)."""
+        return self._world_from_cam.clone()
 
     @property
     def position(self) -> torch.Tensor:
         """Camera centre in the world frame (3,), float64."""
-        return self.T_world_from_cam[:3, 3].clone()
+        return self._world_from_cam[:3, 3].clone()
 
     @property
     def has_extrinsics(self) -> bool:
@@ -153,7 +154,7 @@ class PinholeCamera:
 
     def camera_to_world(self, points_cam: torch.Tensor) -> torch.Tensor:
         """points_cam (..., 3) -> world frame (..., 3)."""
-        return transform_points(self.T_world_from_cam, points_cam)
+        return transform_points(self._world_from_cam, points_cam)
 
     def project_camera(self, points_cam: torch.Tensor) -> Projection:
         """Camera-frame points (..., N, 3) -> Projection(pixels (..., N, 2), depth (..., N)).

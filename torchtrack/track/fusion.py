@@ -52,9 +52,8 @@ import torch
 
 from ..errors import TorchtrackError
 from ..fit.correspondences import CloudIndex, DepthRange, in_view
-from ..sensor.camera import PinholeCamera
+from ..sensor.camera import PinholeCamera, Projection
 from ..sensor.segment import SegmentConfig, segment_foreground
-from .free_space import silhouette_distance
 from .geodesic import geodesic_extrema, label_extrema
 from .local_opt import (
     Observation,
@@ -132,8 +131,8 @@ class Scores(NamedTuple):
     free_space: torch.Tensor | None = None
 
 
-def free_space_violation(vertices: torch.Tensor, obs: Observation, dist_px: torch.Tensor,
-                         cfg: FusionConfig) -> torch.Tensor:
+def free_space_violation(vertices: torch.Tensor, obs: Observation, cfg: FusionConfig,
+                         proj: Projection | None = None) -> torch.Tensor:
     """Metres (..., M) by which model points vertices (..., M, 3) (model space) occupy space the
     depth shows empty: over a background pixel, the distance to the silhouette (pixels beyond
     ``free_space_margin_px``, times depth / f) unless the frame's raw depth there (a floor or a
@@ -141,15 +140,16 @@ def free_space_violation(vertices: torch.Tensor, obs: Observation, dist_px: torc
     floor); over the person, how far they stand in front of the observed surface (beyond
     ``occlusion_tol``). Points outside the image or the depth range
     give 0 (unobserved).
-    ``dist_px`` (H, W) is :func:`~.free_space.silhouette_distance` of the observation's mask."""
-    proj = obs.camera.project(obs.space.to_world(vertices))
+    The silhouette distance is :meth:`Observation.background_distance`; ``proj``:
+    ``obs.project(vertices)`` when the caller has it."""
+    proj = obs.project(vertices) if proj is None else proj
     uv = proj.pixels.round().long()
     H, W = obs.depth.shape
     u, v = uv[..., 0], uv[..., 1]
     inside = in_view(proj, obs.camera, depth_range=obs.depth_range)
     uc, vc = u.clamp(0, W - 1), v.clamp(0, H - 1)
     seen = obs.depth.to(vertices)[vc, uc]
-    off = (dist_px.to(vertices)[vc, uc] - cfg.free_space_margin_px).clamp_min(0) * proj.depth / obs.camera.fx
+    off = (obs.background_distance(vc, uc).to(vertices) - cfg.free_space_margin_px).clamp_min(0) * proj.depth / obs.camera.fx
     if obs.raw_depth is not None:  # over a removed surface (floor, wall) the point may touch it: no evidence
         raw = obs.raw_depth.to(vertices)[vc, uc]
         off = torch.where((raw > 0) & (proj.depth >= raw - cfg.occlusion_tol), torch.zeros_like(off), off)
@@ -199,13 +199,14 @@ def score_hypotheses(posed: Posed, stream: torch.Tensor, observations: Sequence[
         hs = (stream == b).nonzero().squeeze(1)
         if hs.numel() == 0 or len(obs.index) == 0:
             continue
+        vh, nh = v[hs], nrm[hs]
+        proj = obs.project(vh)
         if cfg.free_space_weight > 0:
-            facing = ((v[hs] - obs.camera_position.to(v)) * nrm[hs]).sum(-1) < 0
-            dist = obs.background_px if obs.background_px is not None else silhouette_distance(obs.depth > 0)
-            fs = free_space_violation(v[hs], obs, dist, cfg)
+            facing = ((vh - obs.camera_position.to(v)) * nh).sum(-1) < 0
+            fs = free_space_violation(vh, obs, cfg, proj)
             free[hs] = (fs * facing).sum(1) / facing.sum(1).clamp_min(1)
-        vis = visible_mask(v[hs], nrm[hs], obs, cfg.occlusion_tol)
-        pv, pn = v[hs][vis], nrm[hs][vis]
+        vis = visible_mask(vh, nh, obs, cfg.occlusion_tol, proj=proj)
+        pv, pn = vh[vis], nh[vis]
         _, i = obs.index.nearest(pv)
         d = _pair_distance(pv, obs.points[i].to(pv), pn, 0.5 * obs.spacing).clamp(max=cfg.cap)
         per = torch.zeros(hs.numel(), dtype=v.dtype, device=v.device)
@@ -417,7 +418,8 @@ def segment_frame(depth: torch.Tensor, camera: PinholeCamera, gate: SceneGate | 
     z = depth.detach().cpu().float().numpy()
     roi = _roi(bbox, z.shape, config.roi_margin)
     mask = gate.mask(z, centre.detach().cpu().numpy(), config.radius, roi, segment)
-    mask = _drop_specks(mask, config.min_component)
+    win = np.s_[roi[0]:roi[1], roi[2]:roi[3]]  # the gate keeps nothing outside it: specks lie within
+    mask[win] = _drop_specks(mask[win], config.min_component)
     if int(mask.sum()) < config.min_points:
         return None, gate.planes, f"no person: {int(mask.sum())} foreground pixels near the last position"
     return mask, gate.planes, ""
@@ -463,8 +465,7 @@ def build_observation(depth: torch.Tensor, camera: PinholeCamera, mask: np.ndarr
     seg_depth = torch.where(torch.from_numpy(mask), z, torch.zeros_like(z))
     index = CloudIndex(sub)
     obs = Observation(sub, index, pts.mean(0), seg_depth, camera, space, space.to_model(camera.position.float()),
-                      generator, point_spacing(sub, index), DepthRange(segment.min_depth, segment.max_depth), z,
-                      silhouette_distance(seg_depth > 0))
+                      generator, point_spacing(sub, index), DepthRange(segment.min_depth, segment.max_depth), z)
     return obs, pts
 
 
