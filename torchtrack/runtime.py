@@ -17,6 +17,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import logging
+import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -45,13 +46,20 @@ def keep_freed_memory(threshold_bytes: int = 1 << 30) -> bool:
 
 @contextmanager
 def torch_threads(num: int | None) -> Iterator[None]:
-    """Run a block with ``num`` torch intra-op threads, then restore the setting (None: no change)."""
+    """Run a block with ``num`` torch intra-op threads and as many OpenCV threads (when OpenCV is
+    loaded), then restore the settings (None: no change)."""
+    cv2 = sys.modules.get("cv2")
     before = torch.get_num_threads()
-    if num is None or num == before:
+    cv_before = cv2.getNumThreads() if cv2 is not None else None
+    if num is None or (num == before and cv_before in (None, num)):
         yield
         return
     torch.set_num_threads(num)
+    if cv2 is not None:
+        cv2.setNumThreads(num)
     try:
         yield
     finally:
         torch.set_num_threads(before)
+        if cv2 is not None:
+            cv2.setNumThreads(cv_before)
