@@ -122,6 +122,25 @@ def test_database_and_cloud_descriptors_agree(body_model, small_db, m1, camera, 
     assert float(only_one.float().sum(1).mean()) < 0.1 * float(both.float().sum(1).mean())
 
 
+def test_built_features_and_descriptors_equal_their_slow_twins(body_model, small_db, m1, gen):
+    """The build poses feature and descriptor vertices in one LBS pass of 256 poses, grounding by
+    adding root_tz afterwards; the slow twins pose each set alone with the grounded poses."""
+    from torchtrack.track import depth_descriptor as dd
+
+    rows = torch.randperm(small_db.size, generator=gen)[:300]
+    q = small_db.poses[rows]
+    pts = ft.effector_points(body_model, m1.rest_vertices[None], q, small_db.vertex_ids)
+    fs = ft.features_from_points(pts, torch.zeros(rows.numel()), small_db.weights)
+    torch.testing.assert_close(small_db.features[rows], fs.features, atol=2e-6, rtol=0)
+    torch.testing.assert_close(small_db.origins[rows], fs.origin, atol=2e-6, rtol=0)
+    slow = dd.quantise(dd.pose_descriptors(body_model, m1.rest_vertices[None], q, fs.origin, fs.yaw,
+                                           small_db.desc_vertex_ids, chunk=2048))
+    diff = (small_db.descriptors[rows].int() - slow.int()).abs()
+    # rounding (1e-7 m) may move a vertex across a cell border or a code across a 5 mm step:
+    # measured 40 of 4.4 million codes over 10,000 poses
+    assert int((diff > 0).sum()) <= 0.001 * diff.numel()
+
+
 def test_save_load_roundtrip_and_refusals(body_model, small_db, m1, tmp_path):
     path = small_db.save(tmp_path / "m1.posedb.npz")
     db = PoseDatabase.load(path, body_model, m1)

@@ -55,6 +55,17 @@ def test_splat_matches_a_per_cell_loop(gen):
     torch.testing.assert_close(got[torch.isfinite(ref)], ref[torch.isfinite(ref)])
 
 
+def test_footprint_splat_equals_splatting_the_offset_points(gen):
+    local = torch.rand(2, 300, 3, generator=gen) * torch.tensor([2.4, 1.0, 2.6]) - torch.tensor([1.2, 0.5, 0.2])
+    valid = torch.rand(2, 300, generator=gen) > 0.2
+    off = dd._footprint(0.02, local.dtype, local.device)                                 # (S, 2)
+    copies = local[:, :, None].repeat(1, 1, off.shape[0], 1)
+    copies[..., 0] += off[:, 0]
+    copies[..., 2] += off[:, 1]
+    ref = dd.splat_min_depth(copies.reshape(2, -1, 3), G, valid[..., None].expand(-1, -1, off.shape[0]).reshape(2, -1))
+    assert torch.equal(dd.splat_min_depth(local, G, valid, radius=0.02), ref)
+
+
 def test_descriptor_follows_the_frame(gen):
     pts = _patch(-0.3, 0.3, 0.2, 1.8, lambda x, z: 1.0 + 0.1 * torch.sin(4 * x) + 0.05 * z, step=0.02)
     base = dd.cloud_descriptor(pts, torch.zeros(3), 0.0)

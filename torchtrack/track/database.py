@@ -70,6 +70,10 @@ DB_FORMAT_VERSION = 1
 RERANK_WEIGHT = 128.0
 #: Dimension of the PCA projection of the descriptors indexed for candidate proposals.
 DESCRIPTOR_PCA_DIMS = 32
+#: Poses per LBS pass of :meth:`PoseDatabase.from_poses` on the CPU when descriptors are made
+#: (1,505 vertices per pose): the (B, V, 3, 4) blended transforms of 256 poses stay in cache;
+#: measured 2.5x faster per pose than 2,048 (one thread, 8,192 poses: 0.9 s against 2.3 s).
+CPU_DESCRIPTOR_CHUNK = 256
 
 
 class PoseLookup(NamedTuple):
@@ -184,24 +188,27 @@ class PoseDatabase:
         foot = [sk.JOINT_NAMES.index(n) for n in FOOT_JOINTS]
         foot_rest = m.rest_joints(rest[None])[0, foot, 2] - rest[:, 2].min()
         dids = dd.descriptor_vertex_ids(m) if descriptors else None
-        out_q, out_f, out_o, out_y, out_d, desc_s = [], [], [], [], [], 0.0
-        for i in tqdm(range(0, q_all.shape[0], chunk), desc=f"features {actor.name}", disable=not progress,
-                      leave=False):
-            q = q_all[i:i + chunk].to(dev).clone()
+        # one LBS pass poses the feature vertices and the descriptor vertices together
+        posed_ids = torch.cat([ids, dids.to(dev)]) if descriptors else ids
+        step = min(chunk, CPU_DESCRIPTOR_CHUNK) if descriptors and dev.type == "cpu" else chunk
+        out_q, out_f, out_o, out_y, out_d, desc_s, t_start = [], [], [], [], [], 0.0, time.perf_counter()
+        for i in tqdm(range(0, q_all.shape[0], step), desc=f"features {actor.name}", disable=not progress,
+                      leave=False, mininterval=0.5):
+            q = q_all[i:i + step].to(dev).clone()
             q[:, 2] = 0.0
-            pts, joints = ft.posed_effectors(m, rest[None], q, ids)
+            pts, joints = ft.posed_effectors(m, rest[None], q, posed_ids)
             # Grounding: translation moves every joint and vertex alike, so one FK pass serves both.
-            q[:, 2] = poses.lift[i:i + chunk].to(dev) - (joints[:, foot, 2] - foot_rest).min(1).values
-            pts = pts + torch.cat([torch.zeros_like(q[:, :2]), q[:, 2:3]], 1)[:, None]
+            q[:, 2] = poses.lift[i:i + step].to(dev) - (joints[:, foot, 2] - foot_rest).min(1).values
+            pts[..., 2] += q[:, 2:3]
             yaw = q[:, 3] if frame == "root" else torch.zeros_like(q[:, 3])
-            fs = ft.features_from_points(pts, yaw, w.to(dev))
+            fs = ft.features_from_points(pts[:, :ids.numel()], yaw, w.to(dev))
             out_q.append(q.cpu())
             out_f.append(fs.features.cpu())
             out_o.append(fs.origin.cpu())
             out_y.append(fs.yaw.cpu())
             if descriptors:
                 t0 = time.perf_counter()
-                out_d.append(dd.quantise(dd.pose_descriptors(m, rest[None], q, fs.origin, fs.yaw, dids)).cpu())
+                out_d.append(dd.quantise(dd.points_descriptor(pts[:, ids.numel():], fs.origin, fs.yaw)).cpu())
                 desc_s += time.perf_counter() - t0
         rest_root = m.rest_joints(rest[None])[0, 0].cpu()
         db = cls(torch.cat(out_q), torch.cat(out_f).contiguous(), torch.cat(out_o), torch.cat(out_y),
@@ -209,12 +216,16 @@ class PoseDatabase:
                  rest_checksum(actor.rest_vertices), model.model_checksum, frame, index,
                  {"feature_version": ft.FEATURE_VERSION, "descriptor_version": dd.DESCRIPTOR_VERSION,
                   "descriptor_grid": dd.DEFAULT_GRID.to_json()})
+        t0 = time.perf_counter()
         db.index = FeatureIndex.build(db.features, index)
+        # seconds per step: posing_s FK + LBS + features, descriptors_s splatting the posed vertices
+        db.config.update(posing_s=round(t0 - t_start - desc_s, 3), feature_index_s=round(time.perf_counter() - t0, 3))
         if descriptors:
             t0 = time.perf_counter()
             db.descriptors, db.desc_vertex_ids = torch.cat(out_d), dids.cpu()
-            db.desc_mean, db.desc_basis = dd.fit_projection(dd.dequantise(db.descriptors), DESCRIPTOR_PCA_DIMS)
-            db.desc_index = FeatureIndex.build(db.project_descriptors(dd.dequantise(db.descriptors)), index)
+            metres = dd.dequantise(db.descriptors)
+            db.desc_mean, db.desc_basis = dd.fit_projection(metres, DESCRIPTOR_PCA_DIMS)
+            db.desc_index = FeatureIndex.build(db.project_descriptors(metres), index)
             db.config.update(descriptors_s=round(desc_s, 3), descriptor_index_s=round(time.perf_counter() - t0, 3))
         return db
 

@@ -127,22 +127,35 @@ def splat_min_depth(local: torch.Tensor, grid: DescriptorGrid = DEFAULT_GRID, va
     the minimum frame-y of the points whose (x, z) (each offset by a footprint of ``radius``
     metres, see :func:`_footprint`) falls in it; +inf where none does. ``valid`` (B, N) bool
     masks points out (padding)."""
-    B, N = local.shape[:2]
-    off = _footprint(radius, local.dtype, local.device)                     # (S, 2)
-    x = local[..., 0:1] + off[:, 0]                                          # (B, N, S)
-    z = local[..., 2:3] + off[:, 1]
-    col = torch.floor((x - grid.x_range[0]) / grid.cell).long()
-    row = torch.floor((z - grid.z_range[0]) / grid.cell).long()
+    return _splat(local[..., 0], local[..., 1], local[..., 2], grid, valid, radius)
+
+
+def _splat(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor, grid: DescriptorGrid, valid: torch.Tensor | None,
+           radius: float) -> torch.Tensor:
+    """:func:`splat_min_depth` of frame coordinates x, y, z (B, N) each.
+
+    Cell indices are formed in floating point (small integers, exact) and converted to int64
+    once: per point a handful of elementwise passes instead of a dozen int64 ones."""
+    B = x.shape[0]
+    if radius > 0:
+        off = _footprint(radius, x.dtype, x.device)                          # (S, 2)
+        x, z = x[..., None] + off[:, 0], z[..., None] + off[:, 1]            # (B, N, S)
+        y = y[..., None].expand_as(x)
+        if valid is not None:
+            valid = valid[..., None].expand_as(x)
+        x, y, z = x.reshape(B, -1), y.reshape(B, -1), z.reshape(B, -1)
+        valid = None if valid is None else valid.reshape(B, -1)
+    col = torch.floor((x - grid.x_range[0]) / grid.cell)
+    row = torch.floor((z - grid.z_range[0]) / grid.cell)
     inside = (col >= 0) & (col < grid.cols) & (row >= 0) & (row < grid.rows)
     if valid is not None:
-        inside &= valid[..., None]
+        inside &= valid
     C = grid.size
     # Points outside the grid go to a spare cell C of each row, dropped afterwards.
-    cell = torch.where(inside, row * grid.cols + col, torch.full_like(col, C))
-    flat = (cell + torch.arange(B, device=local.device)[:, None, None] * (C + 1)).reshape(-1)
-    y = local[..., 1:2].expand(B, N, off.shape[0]).reshape(-1)
-    out = torch.full((B * (C + 1),), float("inf"), dtype=local.dtype, device=local.device)
-    out.scatter_reduce_(0, flat, y, reduce="amin", include_self=True)
+    base = (torch.arange(B, device=x.device, dtype=x.dtype) * (C + 1))[:, None]
+    cell = torch.where(inside, row * grid.cols + col, C) + base
+    out = torch.full((B * (C + 1),), float("inf"), dtype=y.dtype, device=y.device)
+    out.scatter_reduce_(0, cell.reshape(-1).long(), y.reshape(-1), reduce="amin", include_self=True)
     return out.reshape(B, C + 1)[:, :C]
 
 
@@ -172,8 +185,25 @@ def points_descriptor(points: torch.Tensor, origin: torch.Tensor, yaw: torch.Ten
                       radius: float = 0.0) -> torch.Tensor:
     """Descriptors (B, C) of world points (B, N, 3) in the frame (origin (B, 3), yaw (B,)),
     x centred on the points' mean (see the module docstring)."""
-    local = centre_x(ft.to_frame(points, origin, yaw), valid)
-    return normalise(splat_min_depth(local, grid, valid, radius), grid)
+    x, y, z = _frame_coords(points, origin, yaw, valid)
+    return normalise(_splat(x, y, z, grid, valid, radius), grid)
+
+
+def _frame_coords(points: torch.Tensor, origin: torch.Tensor, yaw: torch.Tensor,
+                  valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Feature-frame coordinates x, y, z (B, N) each of world points (B, N, 3), x centred as
+    :func:`centre_x`: the arithmetic of ``centre_x(features.to_frame(...))`` (Rz(-yaw) of
+    p - origin), without its stacked (B, N, 3) intermediates."""
+    c, s = torch.cos(-yaw)[:, None], torch.sin(-yaw)[:, None]
+    dx = points[..., 0] - origin[:, None, 0]
+    dy = points[..., 1] - origin[:, None, 1]
+    x = c * dx - s * dy
+    if valid is None:
+        mx = x.mean(1, keepdim=True)
+    else:
+        w = valid.to(x.dtype)
+        mx = (x * w).sum(1, keepdim=True) / w.sum(1, keepdim=True).clamp(min=1)
+    return x - mx, s * dx + c * dy, points[..., 2] - origin[:, None, 2]
 
 
 def cloud_descriptor(cloud: torch.Tensor, origin: torch.Tensor, yaw: float | torch.Tensor,
@@ -209,7 +239,7 @@ def cloud_descriptors(clouds, origins: torch.Tensor, yaw: float | torch.Tensor,
 
 def pose_descriptors(model, rest_vertices: torch.Tensor, poses: torch.Tensor, origins: torch.Tensor,
                      yaw: torch.Tensor, vertex_ids: torch.Tensor, grid: DescriptorGrid = DEFAULT_GRID,
-                     radius: float = 0.0, chunk: int = 2048) -> torch.Tensor:
+                     radius: float = 0.0, chunk: int = 256) -> torch.Tensor:
     """Descriptors (B, C) of a body (rest_vertices (1, P, 3)) under poses (B, 31) (already
     grounded), in the frames origins (B, 3), yaw (B,): the vertices ``vertex_ids`` (V,) posed
     by LBS and splatted (``radius`` > 0 adds a footprint per vertex; measured worse: it

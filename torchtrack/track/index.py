@@ -19,9 +19,18 @@ import torch
 
 from ..errors import TorchtrackError
 
-__all__ = ["FeatureIndex", "Neighbours", "INDEX_KINDS", "brute_force_knn", "set_threads"]
+__all__ = ["FeatureIndex", "Neighbours", "INDEX_KINDS", "HNSW_M", "HNSW_EF_CONSTRUCTION", "brute_force_knn",
+           "set_threads"]
 
 INDEX_KINDS = ("flat", "hnsw")
+#: HNSW graph parameters. Measured on a 50,000-pose database (one thread; 500 queries, features
+#: plus 2 cm, against the exact index; ef_search 64): M 24 / efConstruction 40 builds the 15-D
+#: feature index in 2.2 s and the 32-D descriptor projection index in 2.3-2.8 s, against 3.0-3.6 s
+#: and 4.3-4.6 s for the former 32 / 80, at the same recall or better (features k = 8 / 16 / 32:
+#: 0.998 / 0.998 / 0.996 against 0.997 / 0.996 / 0.993; descriptors k = 64: 0.993 against 0.990)
+#: and the same single-query time (0.04-0.08 ms, load-dominated).
+HNSW_M = 24
+HNSW_EF_CONSTRUCTION = 40
 
 
 class Neighbours(NamedTuple):
@@ -64,9 +73,10 @@ class FeatureIndex:
         return cls(ivf, "ivf", quantiser)
 
     @classmethod
-    def build(cls, features, kind: str = "flat", hnsw_m: int = 32, ef_construction: int = 80,
+    def build(cls, features, kind: str = "flat", hnsw_m: int = HNSW_M, ef_construction: int = HNSW_EF_CONSTRUCTION,
               ef_search: int = 64) -> "FeatureIndex":
-        """Index features (N, D) (tensor or array, any float dtype)."""
+        """Index features (N, D) (tensor or array, any float dtype); ``hnsw_m`` links per node and
+        ``ef_construction`` the build's search breadth (see :data:`HNSW_M`) for ``kind="hnsw"``."""
         if kind not in INDEX_KINDS:
             raise TorchtrackError(f"index kind must be one of {INDEX_KINDS}, got {kind!r}")
         x = _f32(features)
