@@ -174,7 +174,7 @@ def _cloud_samples(observations: Sequence[Observation], n: int, dtype, device) -
 def _pair_distance(x: torch.Tensor, y: torch.Tensor, normal: torch.Tensor, radius: float) -> torch.Tensor:
     """max(|n . (x - y)|, |x - y| - radius) (...) for points x, y, normals n (..., 3)."""
     diff = x - y
-    return torch.maximum((diff * normal).sum(-1).abs(), diff.norm(dim=-1) - radius)
+    return torch.maximum((diff * normal).sum(-1).abs(), torch.linalg.vector_norm(diff, dim=-1) - radius)
 
 
 def score_hypotheses(posed: Posed, stream: torch.Tensor, observations: Sequence[Observation],

@@ -432,7 +432,7 @@ def make_pairs(posed: Posed, observations: Sequence[Observation], cfg: LocalOptC
         pts[b, :ci.numel()] = o.points[ci].to(pts)
         have[b, :ci.numel()] = True
     vc = nearest_rows(pts, v, cand)  # (B, n_c)
-    dc = (pts - _gather(v, vc)).norm(dim=-1)
+    dc = torch.linalg.vector_norm(pts - _gather(v, vc), dim=-1)
     dc = torch.where(have & cand.any(1, keepdim=True), dc, torch.full_like(dc, float("inf")))
     ok_m, ok_c = dm <= cfg.max_distance, dc <= cfg.max_distance
     w_m = ok_m.to(dt) * cfg.mesh_weight / ok_m.sum(1, keepdim=True).clamp_min(1)
@@ -466,7 +466,7 @@ def _rows(posed: Posed, pairs: PairBatch):
     plane = (diff * nrm).sum(-1)
     zero = torch.zeros_like(plane)
     r = torch.where(pairs.point[..., None], diff, torch.stack([plane, zero, zero], -1))
-    dist = torch.where(pairs.point, diff.norm(dim=-1), plane.abs())
+    dist = torch.where(pairs.point, torch.linalg.vector_norm(diff, dim=-1), plane.abs())
     return r, dist, nrm
 
 
@@ -484,7 +484,7 @@ def normal_equations_batched(posed: Posed, pairs: PairBatch, cfg: LocalOptConfig
     diff = _gather(posed.vertices, pairs.vertex) - pairs.target.to(posed.vertices)
     nrm = _gather(posed.normals, pairs.vertex)
     plane = (diff * nrm).sum(-1)
-    dist = torch.where(pairs.point, diff.norm(dim=-1), plane.abs())
+    dist = torch.where(pairs.point, torch.linalg.vector_norm(diff, dim=-1), plane.abs())
     J = _gather(posed.jacobian, pairs.vertex)  # (B, n, 3, 31)
     nJ = torch.einsum("bnc,bncd->bnd", nrm, J)  # plane rows
     w = pairs.weight * robust_weights(dist, cfg.robust, cfg.delta)
