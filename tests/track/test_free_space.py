@@ -26,34 +26,6 @@ def _observation(model, actor, pose, camera, gen, raw=None):
     return obs
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_silhouette_distance_at_pixels_equals_the_full_transform(seed):
-    """The boundary k-d tree gives the exact Euclidean transform (OpenCV's precise mask) at every
-    pixel: random blobs, some touching the image border, with holes."""
-    g = torch.Generator().manual_seed(seed)
-    H, W = 48, 64
-    yy, xx = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
-    mask = torch.zeros(H, W, dtype=torch.bool)
-    for _ in range(4):
-        cy, cx = float(torch.rand(1, generator=g)) * H, float(torch.rand(1, generator=g)) * W
-        r = 2 + 10 * float(torch.rand(1, generator=g))
-        mask |= (yy - cy) ** 2 + (xx - cx) ** 2 <= r * r
-    mask[H // 2, :] = False  # a one-pixel hole across
-    mask |= torch.rand(H, W, generator=g) < 0.01  # specks
-    rows, cols = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
-    got = fs.SilhouetteDistance(mask).at(rows, cols)
-    want = fs.silhouette_distance(mask)
-    assert got.shape == (H, W) and got.dtype == torch.float32
-    assert float((got - want).abs().max()) < 1e-3
-    assert bool((got[mask] == 0).all())
-
-
-def test_silhouette_distance_of_an_empty_mask_is_large():
-    mask = torch.zeros(10, 20, dtype=torch.bool)
-    got = fs.SilhouetteDistance(mask).at(torch.tensor([0, 9]), torch.tensor([0, 19]))
-    assert torch.equal(got, fs.silhouette_distance(mask)[[0, 9], [0, 19]])
-
-
 def test_toward_silhouette_points_at_a_disc():
     H, W, cy, cx, R = 60, 80, 30.0, 40.0, 8.0
     yy, xx = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")

@@ -30,14 +30,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
-import numpy as np
 import torch
-from scipy.spatial import cKDTree
 
 from ..fit.correspondences import in_view
 from ..fit.energy import robust_cost, robust_weights
 
-__all__ = ["FreeSpaceConfig", "FreeSpacePairs", "SilhouetteDistance", "silhouette_distance", "toward_silhouette", "free_space_pairs",
+__all__ = ["FreeSpaceConfig", "FreeSpacePairs", "silhouette_distance", "toward_silhouette", "free_space_pairs",
            "free_space_system", "free_space_energy"]
 
 
@@ -76,34 +74,6 @@ def silhouette_distance(mask: torch.Tensor) -> torch.Tensor:
     if not m.any():
         return torch.full(m.shape, float(max(m.shape)), dtype=torch.float32)
     return torch.from_numpy(cv2.distanceTransform((~m).astype("uint8"), cv2.DIST_L2, cv2.DIST_MASK_PRECISE))
-
-
-class SilhouetteDistance:
-    """Distance in pixels from pixels to the nearest foreground pixel of a mask (H, W) bool, only
-    where asked: the same values as :func:`silhouette_distance` (exact Euclidean), without a
-    full-image transform. The nearest foreground pixel of a background pixel always has a
-    background 4-neighbour (a step from it towards the query along the larger coordinate
-    difference gets closer, so that neighbour is not foreground), so a k-d tree over those
-    boundary pixels is enough; foreground pixels are at 0."""
-
-    def __init__(self, mask: torch.Tensor):
-        m = mask.detach().cpu().numpy().astype(bool)
-        self.mask = m
-        pad = np.pad(m, 1, constant_values=True)  # outside the image is no background
-        all_fg = pad[:-2, 1:-1] & pad[2:, 1:-1] & pad[1:-1, :-2] & pad[1:-1, 2:]
-        rows, cols = np.nonzero(m & ~all_fg)  # foreground pixels with a background 4-neighbour
-        self._empty_value = float(max(m.shape))
-        self.tree = cKDTree(np.stack([rows, cols], 1).astype(np.float64)) if rows.size else None
-
-    def at(self, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
-        """Distances (...) float32 at pixels (rows, cols) (...) long inside the image."""
-        shape = rows.shape
-        r, c = rows.detach().cpu().reshape(-1).numpy(), cols.detach().cpu().reshape(-1).numpy()
-        if self.tree is None:
-            return torch.full(shape, self._empty_value, dtype=torch.float32, device=rows.device)
-        d, _ = self.tree.query(np.stack([r, c], 1).astype(np.float64))
-        d = np.where(self.mask[r, c], 0.0, d).astype(np.float32)
-        return torch.from_numpy(d).reshape(shape).to(rows.device)
 
 
 def toward_silhouette(dist: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:

@@ -63,7 +63,7 @@ from ..body import skeleton as sk
 from ..fit.correspondences import CloudIndex, DepthRange, in_view
 from ..fit.energy import TAU, robust_cost, robust_weights
 from ..sensor.camera import PinholeCamera, Projection
-from .free_space import (FreeSpaceConfig, SilhouetteDistance, free_space_energy, free_space_pairs,
+from .free_space import (FreeSpaceConfig, free_space_energy, free_space_pairs,
                          free_space_system, silhouette_distance)
 
 __all__ = [
@@ -189,17 +189,11 @@ class Observation:
     background_px: torch.Tensor | None = None
     #: cached model -> camera affine maps {(dtype, device): (A (3, 3), b (3,), f (2,), c (2,))}
     _projector: dict = field(default_factory=dict, repr=False, compare=False)
-    _silhouette: SilhouetteDistance | None = field(default=None, repr=False, compare=False)
 
     def background_distance(self, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
-        """Pixels (...) float32 from pixels (rows, cols) (...) long to the nearest person pixel:
-        from ``background_px`` when set, else exactly from the segmentation at those pixels only
-        (:class:`.free_space.SilhouetteDistance`, built once per observation)."""
-        if self.background_px is not None:
-            return self.background_px[rows, cols]
-        if self._silhouette is None:
-            self._silhouette = SilhouetteDistance(self.depth > 0)
-        return self._silhouette.at(rows, cols)
+        """Pixels (...) float32 from pixels (rows, cols) (...) long to the nearest person pixel
+        (:meth:`background_map` there)."""
+        return self.background_map()[rows, cols]
 
     def background_map(self) -> torch.Tensor:
         """The distance map (H, W) (``background_px``, computed on first use)."""
