@@ -44,8 +44,6 @@ import logging
 import os
 import shutil
 import tempfile
-import zipfile
-import zlib
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,9 +55,10 @@ import torch
 from ..errors import DataFileError, TorchtrackError
 from ..io_utils import load_npz_checked, save_npz_checked
 from .camera import PinholeCamera
+from .depth_files import (encode_depth_png, load_depth_array, read_depth_png, read_raw_depth, read_stack,
+                          stack_scale, to_metres)
 from .input_checks import (FRAME_FAULTS, MAX_DEPTH_M, MAX_IMAGE_SIDE, FrameError, camera_from_json,
-                           check_depth_frame, check_npy_size, frame_ok, frame_values, number_field,
-                           read_camera_json, read_json_object)
+                           check_depth_frame, frame_values, number_field, read_camera_json, read_json_object)
 
 __all__ = [
     "FORMAT_NAME", "FORMAT_VERSION", "Frame", "GroundTruth", "DepthSequence", "Sequence",
@@ -74,8 +73,6 @@ log = logging.getLogger(__name__)
 FORMAT_NAME = "torchtrack-depth-sequence"
 FORMAT_VERSION = 1
 DEFAULT_FPS = 30.0
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-_PNG_END = b"IEND\xaeB`\x82"
 
 
 class Frame(NamedTuple):
@@ -117,162 +114,6 @@ class GroundTruth:
 
 
 # --------------------------------------------------------------------------- frames
-def encode_depth_png(depth_m, depth_scale: float = 0.001) -> bytes:
-    """depth (H, W) metres (tensor or array; <= 0 or non-finite = no return) -> 16-bit PNG bytes.
-
-    Depths beyond 65535 * depth_scale cannot be stored and become 0 (no return).
-    """
-    import cv2
-
-    d = depth_m.detach().cpu().double().numpy() if isinstance(depth_m, torch.Tensor) else np.asarray(depth_m, float)
-    if d.ndim != 2:
-        raise TorchtrackError(f"a depth frame must be (H, W), got {d.shape}")
-    units = np.round(np.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0) / depth_scale)
-    units[(units < 0) | (units > 65535)] = 0
-    ok, buf = cv2.imencode(".png", units.astype(np.uint16))
-    if not ok:
-        raise TorchtrackError("OpenCV failed to encode a depth PNG")
-    return buf.tobytes()
-
-
-def read_depth_png(path: str | Path, depth_scale: float = 0.001,
-                   shape: tuple[int, int] | None = None) -> np.ndarray:
-    """A 16-bit depth PNG -> (H, W) float32 metres; checks signature, completeness, bit depth, size.
-
-    Every problem raises :class:`FrameError` naming the file (and a reason code)."""
-    path = Path(path)
-    if path.is_dir():
-        raise FrameError(path, "is a folder, expected a 16-bit depth PNG file", "unreadable")
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise FrameError(path, f"cannot read depth PNG ({exc.strerror or exc})", "unreadable") from None
-    if not data:
-        raise FrameError(path, "PNG file is empty (0 bytes)", "truncated")
-    if not data.startswith(_PNG_SIGNATURE):
-        raise FrameError(path, "not a PNG file (bad signature)", "corrupt")
-    if _PNG_END not in data[-16:]:
-        raise FrameError(path, "PNG is truncated (no IEND chunk at the end)", "truncated")
-    img = _quiet_decode(data)
-    if img is None:
-        raise FrameError(path, "PNG could not be decoded (corrupted data)", "corrupt")
-    if img.dtype != np.uint16:
-        bits = 8 * img.dtype.itemsize
-        raise FrameError(path, f"PNG is {bits}-bit; depth frames must be 16-bit single-channel "
-                               f"(value * depth_scale = metres)", "bit_depth")
-    if img.ndim != 2:
-        raise FrameError(path, f"PNG has {img.shape[2]} channels; depth frames must be single-channel",
-                         "bit_depth")
-    if shape is not None and img.shape != tuple(shape):
-        raise FrameError(path, f"frame is {img.shape[1]}x{img.shape[0]} (WxH) but the camera is "
-                               f"{shape[1]}x{shape[0]}", "wrong_size")
-    return (img.astype(np.float32) * np.float32(depth_scale))
-
-
-def _quiet_decode(data: bytes):
-    """cv2.imdecode without OpenCV's own log lines for broken data (the error says it)."""
-    import cv2
-
-    log_ = getattr(getattr(cv2, "utils", None), "logging", None)
-    level = log_.getLogLevel() if log_ is not None else None
-    try:
-        if log_ is not None:
-            log_.setLogLevel(log_.LOG_LEVEL_SILENT)
-        return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    finally:
-        if log_ is not None:
-            log_.setLogLevel(level)
-
-
-def read_raw_depth(path: str | Path, width: int, height: int, depth_scale: float = 0.001,
-                   dtype: str = "<u2") -> torch.Tensor:
-    """A headerless raw frame (row-major, little-endian uint16 by default) -> (H, W) float32 metres."""
-    path = Path(path)
-    itemsize = np.dtype(dtype).itemsize
-    if path.is_dir():
-        raise FrameError(path, "is a folder, expected a raw depth frame file", "unreadable")
-    try:
-        size = path.stat().st_size
-    except OSError as exc:
-        raise FrameError(path, f"cannot read raw depth frame ({exc.strerror or exc})", "unreadable") from None
-    expected = width * height * itemsize
-    if size != expected:
-        raise FrameError(path, f"raw frame has {size} bytes, expected {width}x{height}x{itemsize} = "
-                               f"{expected}; check width, height and dtype",
-                         "truncated" if size < expected else "wrong_size")
-    try:
-        a = np.fromfile(path, dtype=dtype).reshape(height, width)
-    except (OSError, ValueError) as exc:
-        raise FrameError(path, f"cannot read raw depth frame ({exc})", "unreadable") from None
-    return torch.from_numpy(a.astype(np.float32) * np.float32(depth_scale))
-
-
-def _read_stack(path: str | Path, key: str | None = None, mmap: bool = False) -> np.ndarray:
-    """The raw depth stack (T, H, W) (or (1, H, W)) of an .npy/.npz file, structure checked
-    (readable, no pickle, integer or float dtype, 2 or 3 dims); values are not looked at.
-    ``mmap``: map an .npy instead of reading it (frames are read when used)."""
-    path = Path(path)
-    if not path.exists():
-        raise DataFileError(path, "depth array file not found")
-    if path.is_dir():
-        raise DataFileError(path, "is a folder, expected an .npy/.npz depth stack file")
-    if path.stat().st_size == 0:
-        raise DataFileError(path, "depth array file is empty (0 bytes)")
-    try:
-        if path.suffix == ".npz":
-            with np.load(path, allow_pickle=False) as z:
-                names = list(z.files)
-                name = key or ("depth" if "depth" in names else (names[0] if len(names) == 1 else None))
-                if name is None or name not in names:
-                    raise DataFileError(path, f"npz holds {names}; say which is the depth stack (key=...)")
-                a = z[name]
-        else:
-            check_npy_size(path)
-            a = np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
-    except DataFileError:
-        raise
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
-        if "allow_pickle" in str(exc):
-            raise DataFileError(path, "holds pickled Python objects, not a numeric depth array") from None
-        raise DataFileError(path, f"not a readable npy/npz array ({exc})") from None
-    if a.ndim == 2:
-        a = a[None]
-    if a.ndim != 3:
-        raise DataFileError(path, f"depth stack must be (T, H, W) or (H, W), got shape {a.shape}")
-    if not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)):
-        raise DataFileError(path, f"depth stack has dtype {a.dtype}; expected integers or floats")
-    return a
-
-
-def _stack_scale(a: np.ndarray, depth_scale: float | None) -> float:
-    return depth_scale if depth_scale is not None else (0.001 if np.issubdtype(a.dtype, np.integer) else 1.0)
-
-
-def _to_metres(a: np.ndarray, scale: float) -> torch.Tensor:
-    return torch.from_numpy((np.asarray(a).astype(np.float64) * scale).astype(np.float32))
-
-
-def load_depth_array(path: str | Path, depth_scale: float | None = None,
-                     key: str | None = None) -> torch.Tensor:
-    """A .npy/.npz depth stack (T, H, W) or single frame (H, W) -> (T, H, W) float32 metres.
-
-    Integer arrays are depth units times ``depth_scale`` (default 0.001: millimetres);
-    float arrays are metres unless ``depth_scale`` is given. An .npz holds the stack
-    under ``key`` (default: ``depth``, or its only array). Missing depth must be 0;
-    NaN, inf or negative values are rejected, naming the frames (:func:`open_sequence`
-    instead loses only the frames that hold them).
-    """
-    a = _read_stack(path, key)
-    try:
-        frame_values(a, path, None)
-    except FrameError as exc:
-        frames = [t for t in range(len(a)) if not frame_ok(a[t])]
-        shown = ", ".join(map(str, frames[:10])) + (", ..." if len(frames) > 10 else "")
-        raise DataFileError(path, f"{exc.problem} (frames {shown})") from None
-    return _to_metres(a, _stack_scale(a, depth_scale))
-
-
-# ------------------------------------------------------------------------ sequences
 class DepthSequence(ABC):
     """Common interface: len, integer indexing (negative allowed) -> Frame, iteration,
     ``camera``, ``timestamps`` (T,) seconds, ``stack(start, stop)`` -> (T', H, W)."""
@@ -434,7 +275,7 @@ class StackSequence(ArraySequence):
         i = self._index(int(index))
         a = np.asarray(self._array[i])
         frame_values(a, self.source, i)
-        return _to_metres(a, self.scale)
+        return to_metres(a, self.scale)
 
 
 _DOCUMENTATION_SUFFIXES = {".txt", ".md", ".rst", ".json", ".csv", ".yaml", ".yml", ".html", ".pdf"}
@@ -513,8 +354,8 @@ def open_sequence(path: str | Path, camera: PinholeCamera | None = None, **kwarg
                                          "raw frames and npy/npz stacks")
         camera = read_camera_json(sidecar)
     if is_stack:
-        a = _read_stack(path, mmap=path.suffix == ".npy")
-        return StackSequence(a, camera, _stack_scale(a, kwargs.pop("depth_scale", None)), path, **kwargs)
+        a = read_stack(path, mmap=path.suffix == ".npy")
+        return StackSequence(a, camera, stack_scale(a, kwargs.pop("depth_scale", None)), path, **kwargs)
     if is_png and path.is_file():
         scale = kwargs.pop("depth_scale", None)
         depth = read_depth_png(path, 0.001 if scale is None else scale, shape=camera.shape)
