@@ -77,7 +77,7 @@ class CloudIndex:
             raise ValueError(f"points must be (N, 3), got {tuple(points.shape)}")
         self.points = points
         self._host = points.detach().cpu().double().numpy()
-        self.tree = cKDTree(self._host)
+        self.tree = cKDTree(self._host, balanced_tree=False, compact_nodes=False)  # same answers, half the build
 
     def __len__(self) -> int:
         return self.points.shape[0]

@@ -401,7 +401,7 @@ def nearest_rows(x: torch.Tensor, y: torch.Tensor, allowed: torch.Tensor | None 
         ids = torch.arange(y.shape[1]) if allowed is None else allowed[b].nonzero().squeeze(1).cpu()
         if ids.numel() == 0:
             continue
-        _, j = cKDTree(ys[b, ids.numpy()]).query(xs[b])
+        _, j = cKDTree(ys[b, ids.numpy()], balanced_tree=False, compact_nodes=False).query(xs[b])
         out[b] = ids[torch.as_tensor(j, dtype=torch.long)]
     return out.to(x.device)
 
