@@ -53,10 +53,10 @@ KS = (1, 2, 4, 8, 16, 32)
 
 def build_timing(model, actors, size, seed, library_seconds):
     """Full rebuild for the first actor, then features of the same pose set for the rest and the mean."""
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     db0 = PoseDatabase.build(model, actors[0], size=size, seed=seed, library_seconds=library_seconds,
                              progress=False)
-    full_s = time.perf_counter() - t0
+    full_s, full_cpu_s = time.perf_counter() - t0, time.process_time() - c0
     dbs = {actors[0].name: db0}
     ps = PoseSet(db0.poses, db0.lift, db0.source)
     per_actor = {}
@@ -64,12 +64,12 @@ def build_timing(model, actors, size, seed, library_seconds):
         t0 = time.perf_counter()
         dbs[a.name] = PoseDatabase.from_poses(model, a, ps, index=db0.index_kind, progress=False)
         per_actor[a.name] = time.perf_counter() - t0
-    return dbs, {"full_rebuild_s": full_s, "pose_set_s": db0.config["pose_set_s"],
+    return dbs, {"full_rebuild_s": full_s, "full_rebuild_cpu_s": full_cpu_s, "pose_set_s": db0.config["pose_set_s"],
                  "features_s": db0.config["features_s"], "features_only_s": per_actor,
-                 "descriptors_s": db0.config.get("descriptors_s"),
+                 "posing_s": db0.config.get("posing_s"), "descriptors_s": db0.config.get("descriptors_s"),
+                 "feature_index_s": db0.config.get("feature_index_s"),
                  "descriptor_index_s": db0.config.get("descriptor_index_s"),
-                 "sources": {"motion": int((db0.source == 0).sum()), "mirrored": int((db0.source == 1).sum()),
-                             "sampled": int((db0.source == 2).sum())}}
+                 "sources": db0.config["sources"]}
 
 
 def lookup_latency(db, repeats=200):
@@ -287,10 +287,12 @@ def main(argv=None) -> int:
     actors = [Actor.benchmark(model, n) for n in args.actors]
     dbs, build = build_timing(model, actors, args.size, args.seed, args.library_seconds)
     print(f"full rebuild of {args.size} poses for {actors[0].name}: {build['full_rebuild_s']:.1f} s "
-          f"(pose set {build['pose_set_s']:.1f} s, features {build['features_s']:.1f} s); sources {build['sources']}")
+          f"({build['full_rebuild_cpu_s']:.1f} s CPU; pose set {build['pose_set_s']:.1f} s, features, descriptors "
+          f"and indices {build['features_s']:.1f} s); sources {build['sources']}; load average {load0}")
+    print(f"  of which posing (FK + LBS + features) {build['posing_s']} s, descriptors {build['descriptors_s']} s, "
+          f"feature index {build['feature_index_s']} s, descriptor PCA + index {build['descriptor_index_s']} s")
     print("features only:", {k: round(v, 2) for k, v in build["features_only_s"].items()})
     lat, hnsw_build_s = lookup_latency(dbs[actors[0].name])
-    print(f"descriptors: {build['descriptors_s']} s, their PCA + index: {build['descriptor_index_s']} s")
     bench_report.print_table(lat, ["k", "flat_query_ms", "hnsw_query_ms", "hnsw_recall", "flat_4variants_ms",
                                    "hnsw_4variants_ms", "hnsw_rerank_ms", "cloud_descriptor_ms"])
     print(f"hnsw build: {hnsw_build_s:.2f} s")

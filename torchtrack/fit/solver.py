@@ -35,11 +35,11 @@ import torch
 
 from ..body import skeleton as sk
 from .correspondences import Pairs
-from .energy import (TAU, RowLayout, frame_energy, jacobian_rows, normal_equations, pair_normals, pair_points,
-                     residuals, robust_weights, row_layout)
+from .energy import (TAU, Residuals, RowLayout, jacobian_rows, normal_equations, pair_normals, pair_points,
+                     residuals, robust_cost, robust_weights, row_layout)
 
-__all__ = ["SolverSettings", "BodyState", "LMTrace", "posed", "total_energy", "linearise", "lm_solve",
-           "pose_gauss_newton"]
+__all__ = ["SolverSettings", "BodyState", "LMTrace", "posed", "total_energy", "frame_residuals", "linearise",
+           "lm_solve", "pose_gauss_newton"]
 
 
 @dataclass(frozen=True)
@@ -117,8 +117,21 @@ def total_energy(model, state: BodyState, pairs: Sequence[Pairs], settings: Solv
     """Robust energy () of all frames plus priors; ``out`` reuses a forward pass of ``state``."""
     out = posed(model, state, rest_vertices) if out is None else out
     layouts = [row_layout(p) for p in pairs] if layouts is None else layouts
-    e = sum(frame_energy(out.vertices[k], out.normals[k], p, lay, robust=settings.robust, delta=settings.delta)
-            for k, (p, lay) in enumerate(zip(pairs, layouts)))
+    return _energy(state, pairs, frame_residuals(out, pairs, layouts), settings, ref_poses)
+
+
+def frame_residuals(out, pairs: Sequence[Pairs], layouts: Sequence[RowLayout]) -> list[Residuals]:
+    """Per frame the :class:`~.energy.Residuals` of its pairs at a forward pass ``out`` (vertices
+    and normals (K, P, 3)): what both the energy and the linearisation read."""
+    return [residuals(pair_points(out.vertices[k], p), pair_normals(out.normals[k], p), p, lay)
+            for k, (p, lay) in enumerate(zip(pairs, layouts))]
+
+
+def _energy(state: BodyState, pairs: Sequence[Pairs], res: Sequence[Residuals], settings: SolverSettings,
+            ref_poses: torch.Tensor | None) -> torch.Tensor:
+    """Robust energy () of the frames' residuals ``res`` plus the priors at ``state``
+    (per frame :func:`~.energy.frame_energy`, from residuals already made)."""
+    e = sum((p.weights * robust_cost(r.distance, settings.robust, settings.delta)).sum() for p, r in zip(pairs, res))
     return e + _prior(state, ref_poses, settings)
 
 
@@ -134,8 +147,10 @@ def _vertex_jacobian(model, state: BodyState, k: int, ids: torch.Tensor,
 
 def linearise(model, state: BodyState, pairs: Sequence[Pairs], settings: SolverSettings, out,
               rest_vertices: torch.Tensor | None = None, ref_poses: torch.Tensor | None = None,
-              layouts: Sequence[RowLayout] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Gauss-Newton system (H (N, N), g (N,)) of all frames at ``state`` (``out`` its forward pass).
+              layouts: Sequence[RowLayout] | None = None,
+              res: Sequence[Residuals] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gauss-Newton system (H (N, N), g (N,)) of all frames at ``state`` (``out`` its forward pass;
+    ``res``: its :func:`frame_residuals` when already made, then ``out`` is not read).
 
     Unknowns: [phi (S), chi_1 (31), ..., chi_K (31)], N = S + 31 K (S = 0 when the shape is fixed).
     """
@@ -146,11 +161,11 @@ def linearise(model, state: BodyState, pairs: Sequence[Pairs], settings: SolverS
     H = torch.zeros(N, N, dtype=dt, device=state.poses.device)
     g = torch.zeros(N, dtype=dt, device=state.poses.device)
     layouts = [row_layout(p) for p in pairs] if layouts is None else layouts
-    for k, (p, lay) in enumerate(zip(pairs, layouts)):
-        res = residuals(pair_points(out.vertices[k], p), pair_normals(out.normals[k], p), p, lay)
-        w = (p.weights * robust_weights(res.distance, settings.robust, settings.delta))[lay.pair]
-        rows = jacobian_rows(_vertex_jacobian(model, state, k, p.vertex_ids, rest_vertices), res, p, lay)
-        ne = normal_equations(rows, res, w)
+    res = frame_residuals(out, pairs, layouts) if res is None else res
+    for k, (p, lay, r) in enumerate(zip(pairs, layouts, res)):
+        w = (p.weights * robust_weights(r.distance, settings.robust, settings.delta))[lay.pair]
+        rows = jacobian_rows(_vertex_jacobian(model, state, k, p.vertex_ids, rest_vertices), r, p, lay)
+        ne = normal_equations(rows, r, w)
         idx = torch.cat([torch.arange(S), S + 31 * k + torch.arange(31)]).to(H.device)
         H.index_put_((idx[:, None], idx[None]), ne.H, accumulate=True)
         g.index_add_(0, idx, ne.g)
@@ -202,31 +217,39 @@ def _select(accept: torch.Tensor, a, b):
 
 def lm_solve(model, state: BodyState, pairs: Sequence[Pairs], settings: SolverSettings = SolverSettings(),
              iterations: int = 10, *, rest_vertices: torch.Tensor | None = None,
-             ref_poses: torch.Tensor | None = None, damping: torch.Tensor | None = None
+             ref_poses: torch.Tensor | None = None, damping: torch.Tensor | None = None, out=None
              ) -> tuple[BodyState, LMTrace, torch.Tensor]:
     """Run up to ``iterations`` LM iterations at fixed pairs (one per frame).
 
-    state: BodyState (shape (1, S) or None with ``rest_vertices`` (1, P, 3)), poses (K, 31).
-    Returns (new state, trace, damping () to carry into the next ICP round).
+    state: BodyState (shape (1, S) or None with ``rest_vertices`` (1, P, 3)), poses (K, 31);
+    ``out``: its forward pass (:func:`posed`) when the caller has it (used unless the joint
+    limits move the state). Returns (new state, trace, damping () to carry into the next ICP round).
+
+    The residuals of the state (and of every candidate) are made once and serve both its
+    energy and, when accepted, its linearisation.
     """
     dt, dev = state.poses.dtype, state.poses.device
     limits = sk.dof_limits(dt, dev) if settings.limits else None
     if limits is not None:
-        state = BodyState(state.shape, torch.maximum(torch.minimum(state.poses, limits[1]), limits[0]))
+        clamped = torch.maximum(torch.minimum(state.poses, limits[1]), limits[0])
+        if out is not None and not torch.equal(clamped, state.poses):
+            out = None
+        state = BodyState(state.shape, clamped)
     mu = torch.as_tensor(settings.damping, dtype=dt, device=dev) if damping is None else damping
     layouts = [row_layout(p) for p in pairs]
-    out = posed(model, state, rest_vertices)
-    E = total_energy(model, state, pairs, settings, rest_vertices, out, ref_poses, layouts)
+    res = frame_residuals(posed(model, state, rest_vertices) if out is None else out, pairs, layouts)
+    E = _energy(state, pairs, res, settings, ref_poses)
     energies, mus, accepted = [], [], []
     last_check = E
     it = 0
     for it in range(1, iterations + 1):
-        H, g = linearise(model, state, pairs, settings, out, rest_vertices, ref_poses, layouts)
+        H, g = linearise(model, state, pairs, settings, None, rest_vertices, ref_poses, layouts, res=res)
         cand = _apply_step(state, _damped_step(H, g, mu), limits)
-        out_c = posed(model, cand, rest_vertices)
-        E_c = total_energy(model, cand, pairs, settings, rest_vertices, out_c, ref_poses, layouts)
+        res_c = frame_residuals(posed(model, cand, rest_vertices), pairs, layouts)
+        E_c = _energy(cand, pairs, res_c, settings, ref_poses)
         acc = E_c < E
-        state, out = _select(acc, cand, state), _select(acc, out_c, out)
+        state = _select(acc, cand, state)
+        res = [_select(acc, a, b) for a, b in zip(res_c, res)]
         E = torch.where(acc, E_c, E)
         mu = torch.where(acc, mu * settings.damping_down, mu * settings.damping_up).clamp(
             settings.damping_min, settings.damping_max)
