@@ -87,3 +87,20 @@ def test_fit_pose_tracks_a_moved_body(model13, near_camera):
                             num_mesh=1000, num_cloud=3000, generator=torch.Generator().manual_seed(0))
     err = (model13.pose_rest(rest, pose).vertices - model13.pose_rest(rest, truth).vertices).norm(dim=-1)
     assert float(err.mean()) < 1.5e-3 and float(err.max()) < 5e-3 and energy < 2e-6
+
+
+def test_a_given_forward_pass_is_reused_only_when_the_limits_leave_the_state(model13):
+    """lm_solve(out=...) skips one forward pass and gives exactly the same result; a start outside
+    the joint limits is clamped first, so its forward pass is stale and is recomputed."""
+    from torchtrack.fit.solver import posed
+
+    g = torch.Generator().manual_seed(5)
+    target = model13(torch.randn(1, 13, generator=g).expand(2, -1), calibration_poses()).vertices
+    pairs = [_vertex_pairs(target[k], torch.arange(0, model13.num_vertices, 5)) for k in range(2)]
+    s = SolverSettings(robust="huber", check_every=100)
+    for start in (calibration_poses(), calibration_poses() + 4.0 * (torch.arange(31) == sk.dof_index("knee_l_flex"))):
+        st0 = BodyState(torch.zeros(1, 13), start)
+        ref, tr_ref, mu_ref = lm_solve(model13, st0, pairs, s, 4)
+        got, tr, mu = lm_solve(model13, st0, pairs, s, 4, out=posed(model13, st0))
+        assert torch.equal(got.poses, ref.poses) and torch.equal(got.shape, ref.shape)
+        assert torch.equal(tr.energy, tr_ref.energy) and torch.equal(mu, mu_ref)
