@@ -494,11 +494,27 @@ def normal_equations_batched(posed: Posed, pairs: PairBatch, cfg: LocalOptConfig
     return H, g, energy
 
 
+@functools.lru_cache(maxsize=8)
+def _dof_limits(dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`skeleton.dof_limits`, made once per dtype and device (outside inference mode, so
+    that any caller may use them); read only."""
+    with torch.inference_mode(False):
+        return sk.dof_limits(dtype, device)
+
+
+@functools.lru_cache(maxsize=8)
+def _rotation_mask(dtype, device) -> torch.Tensor:
+    """(31,) 1 on the rotational DoF but the yaw, 0 on the translations and the yaw; read only."""
+    with torch.inference_mode(False):
+        mask = torch.zeros(sk.NUM_DOF, dtype=dtype, device=device)
+        mask[4:] = 1.0
+        return mask
+
+
 def _prior_terms(pose: torch.Tensor, ref: torch.Tensor, weight: float):
     """Prior Hessian diagonal (31,) and gradient (B, 31) on the rotational DoF (not the yaw)."""
-    mask = torch.zeros(pose.shape[-1], dtype=pose.dtype, device=pose.device)
-    mask[4:] = 1.0
-    return weight * mask, weight * mask * (pose - ref)
+    mask = weight * _rotation_mask(pose.dtype, pose.device)
+    return mask, mask * (pose - ref)
 
 
 def _damped_solve(H: torch.Tensor, g: torch.Tensor, mu: torch.Tensor) -> torch.Tensor:
@@ -556,7 +572,7 @@ def merge_states(state: GNState, extra: GNState, rows: torch.Tensor, keep_jacobi
 def gn_start(model, template: BodyTemplate, poses: torch.Tensor, cfg: LocalOptConfig = LocalOptConfig(),
              ref_poses: torch.Tensor | None = None) -> GNState:
     """GN state at poses (B, 31) (clamped into the joint limits); ref_poses default: the poses."""
-    limits = sk.dof_limits(poses.dtype, poses.device) if cfg.limits else None
+    limits = _dof_limits(poses.dtype, poses.device) if cfg.limits else None
     q = _clamp(poses.detach().clone(), limits)
     ref = q.clone() if ref_poses is None else ref_poses.to(q)
     mu = torch.full((q.shape[0],), cfg.damping, dtype=q.dtype, device=q.device)
@@ -576,7 +592,7 @@ def gn_iterate(model, template: BodyTemplate, state: GNState, observations: Sequ
     kinematics pass, with the Jacobian unless it is the last iteration and not
     ``keep_jacobian``), and per-stream acceptance by the energy of those pairs.
     """
-    limits = sk.dof_limits(state.poses.dtype, state.poses.device) if cfg.limits else None
+    limits = _dof_limits(state.poses.dtype, state.poses.device) if cfg.limits else None
     q, posed, mu, ref, energy = state
     for it in range(iterations):
         pairs = make_pairs(posed, observations, cfg)
