@@ -1,4 +1,5 @@
-"""Benchmark the body model: forward, full Jacobian, joints-only FK.
+"""Benchmark the body model: forward, full Jacobian, joints-only FK, and the tracker's hot call
+(``BodyModel.pose_vertices`` of the M = 600 tracking vertices, as ``local_opt.pose_body`` makes it).
 
     python scripts/bench_body.py [--device cpu|cuda] [--threads N]
 
@@ -13,6 +14,7 @@ import torch
 
 from torchtrack.bench_report import print_table, time_ms, write_json
 from torchtrack.body import BodyModel
+from torchtrack.track.local_opt import body_template, tracking_vertex_ids
 
 
 def main() -> None:
@@ -44,11 +46,23 @@ def main() -> None:
         s3, p3 = inputs(50_000)
         rows.append({"case": "joints-only FK", "batch": 50_000,
                      "ms": time_ms(lambda: model.joints(s3, p3), repeats=3, warmup=1, device=dev)})
+        ids = tracking_vertex_ids(model).to(dev)
+        tpl = body_template(model, model.actor_vertices("M1"), ids)
+        for B in (1, 8):
+            q = inputs(B)[1]
+            for jac in (True, False):
+                call = lambda q=q, jac=jac: model.pose_vertices(  # noqa: E731
+                    tpl.rest_points, q, tpl.ids, jacobian=jac, rest_joints=tpl.rest_joints, rest_normals=tpl.rest_normals)
+                rows.append({"case": f"pose_vertices M=600{' + Jacobian' if jac else ''}", "batch": B,
+                             "ms": time_ms(call, repeats=200, warmup=10, device=dev)})
     print_table(rows, ["case", "batch", "ms"])
     results = {
         "forward_b1_ms": rows[0]["ms"], "forward_b1024_ms": rows[1]["ms"], "jacobian_b1_ms": rows[2]["ms"],
         "forward_plus_jacobian_b1_ms": rows[3]["ms"], "joints_fk_b50000_ms": rows[4]["ms"],
-        "targets": {"forward_plus_jacobian_b1_ms": 10.0, "joints_fk_b50000_ms": 1000.0}, "device": dev,
+        "pose_vertices_jac_b1_ms": rows[5]["ms"], "pose_vertices_b1_ms": rows[6]["ms"],
+        "pose_vertices_jac_b8_ms": rows[7]["ms"], "pose_vertices_b8_ms": rows[8]["ms"],
+        "targets": {"forward_plus_jacobian_b1_ms": 3.0, "joints_fk_b50000_ms": 1000.0,
+                    "pose_vertices_jac_b1_ms": 1.0, "pose_vertices_b1_ms": 0.5}, "device": dev,
     }
     print(f"wrote {write_json('body', results, args.out)}")
 

@@ -215,18 +215,21 @@ def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor, vertex_faces: to
     """Area-weighted unit vertex normals (B, P, 3) of vertices (B, P, 3), faces (F, 3).
 
     ``vertex_faces`` (P, D) from :func:`vertex_face_table` turns the scatter into a gather, faster
-    for small batches; its (B, P, D, 3) temporary is D times the output, so batches above
-    ``_GATHER_MAX_BATCH`` keep the scatter.
+    for small batches; its (B, D, P, 3) temporary is D times the output, so batches above
+    ``_GATHER_MAX_BATCH`` keep the scatter. Gathering slot-major and summing over the outer
+    dim is about twice as fast as a (P, D) gather summed over its middle dim.
     """
-    a, b, c = (vertices[:, faces[:, k]] for k in range(3))
-    fn = torch.linalg.cross(b - a, c - a)
     if vertex_faces is None or vertices.shape[0] > _GATHER_MAX_BATCH:
+        a, b, c = (vertices[:, faces[:, k]] for k in range(3))
+        fn = torch.linalg.cross(b - a, c - a)
         n = torch.zeros_like(vertices)
         for k in range(3):
             n = n.index_add(1, faces[:, k], fn)
-    else:
-        fn = torch.cat([fn, fn.new_zeros(fn.shape[0], 1, 3)], 1)
-        n = fn[:, vertex_faces].sum(2)
+        return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    B, P, F = *vertices.shape[:2], faces.shape[0]
+    a, b, c = vertices.index_select(1, faces.reshape(-1)).view(B, F, 3, 3).unbind(2)
+    fn = torch.cat([cross3(b - a, c - a), vertices.new_zeros(B, 1, 3)], 1)  # face F: the table's padding
+    n = fn.index_select(1, vertex_faces.T.reshape(-1)).view(B, -1, P, 3).sum(1)  # sum over the D slots
     return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
 
@@ -240,3 +243,75 @@ def ancestor_matrix(parents: tuple[int, ...]) -> torch.Tensor:
             anc[i, j] = True
             j = parents[j]
     return anc
+
+
+# ----------------------------------------------------------------------------------------------
+# Small-batch forward kinematics. At tracking batch sizes every torch op costs about 3 us while
+# the arithmetic is negligible, so these forms minimise the number of ops (``@`` on stacked 3x3
+# and 4x4 blocks, pointer doubling instead of a loop over tree levels). Large batches keep
+# :func:`local_rotations` / :func:`forward_kinematics` (broadcast products are faster there).
+
+def padded_slot_rotations(angles: torch.Tensor, K: torch.Tensor, K2: torch.Tensor, eye: torch.Tensor) -> torch.Tensor:
+    """Rodrigues rotations (B, n, 3, 3) of angles (B, n) about axes given by their cross-product
+    matrices K (n, 3, 3) and K2 = K @ K: R = I + sin(t) K + (1 - cos(t)) K^2 (exact for unit axes;
+    a zero axis with angle 0, the padding of the slot tables, gives exactly I); eye (3, 3)."""
+    s = torch.sin(angles)[..., None, None]
+    cm = (1 - torch.cos(angles))[..., None, None]
+    return s * K + cm * K2 + eye
+
+
+def local_from_slots(E: torch.Tensor) -> torch.Tensor:
+    """Local rotations (B, R, 3, 3) from three slot rotations per joint E (B, R, 3, 3, 3),
+    applied in slot order: L = E_0 @ E_1 @ E_2 (padding slots are identities)."""
+    return E[:, :, 0] @ E[:, :, 1] @ E[:, :, 2]
+
+
+def local_slot_axes(E: torch.Tensor, axes: torch.Tensor) -> torch.Tensor:
+    """Slot axes expressed in the joint's posed frame, as columns (B, R, 3, 3).
+
+    The world axis of slot k of joint r is R_parent E_0..E_{k-1} a_k; since E_k a_k = a_k it
+    equals R_r l_k with l_2 = a_2, l_1 = E_2^T a_1, l_0 = E_2^T E_1^T a_0 (R_r = R_parent E_0 E_1 E_2).
+    E (B, R, 3, 3, 3) slot rotations; axes (R, 3, 3) unit axis of slot k in row k (zero for padding).
+    """
+    E1t, E2t = E[:, :, 1].transpose(-1, -2), E[:, :, 2].transpose(-1, -2)
+    v0 = E1t @ axes[:, 0, :, None]  # (B, R, 3, 1)
+    l01 = E2t @ torch.cat([v0, axes[:, 1, :, None].expand_as(v0)], -1)  # (B, R, 3, 2)
+    return torch.cat([l01, axes[:, 2, :, None].expand_as(v0)], -1)
+
+
+def local_skin_transforms(L: torch.Tensor, o_rot: torch.Tensor, translation: torch.Tensor,
+                          eye: torch.Tensor) -> torch.Tensor:
+    """Homogeneous local skinning transforms (B, R + 1, 4, 4) with a final identity (the parent of
+    the root for :func:`compose_to_root`).
+
+    Joint r rotates about its rest position: x -> L_r (x - o_r) + o_r; the root (position 0) also
+    translates by ``translation`` (B, 3). L (B, R, 3, 3); o_rot (B, R, 3) rest positions; eye (4, 4).
+    The global skinning transform of r is the product of these along its path to the root.
+    """
+    B, R = L.shape[:2]
+    t = o_rot - (L @ o_rot[..., None])[..., 0]
+    t = torch.cat([t[:, :1] + translation[:, None], t[:, 1:]], 1)
+    top = torch.cat([L, t[..., None]], -1)  # (B, R, 3, 4)
+    T = torch.cat([top, eye[3:].expand(B, R, 1, 4)], 2)
+    return torch.cat([T, eye.expand(B, 1, 4, 4)], 1)
+
+
+def compose_to_root(T: torch.Tensor, jumps: list[torch.Tensor]) -> torch.Tensor:
+    """Global transforms by pointer doubling: T (B, R + 1, 4, 4) local transforms (last: identity);
+    jumps[i] (R + 1,) the 2^i-th ancestor of each position (R past the root). After the rounds,
+    T_r = T_root @ ... @ T_parent @ T_r for every r (products associate differently from a
+    sequential pass, so results agree to rounding)."""
+    for a in jumps:
+        T = T.index_select(1, a) @ T
+    return T
+
+
+def doubling_jumps(parent: list[int]) -> list[torch.Tensor]:
+    """Ancestor tables for :func:`compose_to_root`: parent[r] (R,) with -1 at the root."""
+    R = len(parent)
+    a = [p if p >= 0 else R for p in parent] + [R]
+    jumps = []
+    while any(x != R for x in a[:R]):  # some position still has a 2^i-th ancestor
+        jumps.append(torch.tensor(a))
+        a = [a[x] for x in a]
+    return jumps

@@ -78,7 +78,8 @@ class BodyModel(nn.Module):
         self.register_buffer("regressor_vertices", torch.as_tensor(data.regressor_vertices, dtype=torch.long))
         self.register_buffer("regressor_weights", f32(data.regressor_weights))
         self.register_buffer("actor_rest_vertices", f32(data.actor_vertices))
-        self.register_buffer("vertex_faces", kin.vertex_face_table(self.faces, P), persistent=False)
+        # slot-major storage: vertex_normals reads it as vertex_faces.T without a copy
+        self.register_buffer("vertex_faces", kin.vertex_face_table(self.faces, P).T.contiguous().T, persistent=False)
         self.register_buffer("joint_template", self._regress(self.template[None])[0])
         self.register_buffer("joint_dirs", self._regress(self.shape_dirs))
         self._init_skeleton()
@@ -181,17 +182,78 @@ class BodyModel(nn.Module):
         return torch.linalg.solve(D @ D.T, D @ r.T).T
 
     # ----------------------------------------------------------------- pose
+    # Two forward kinematics: the broadcast one of :mod:`kinematics` (fastest for thousands of
+    # poses) and, up to _SMALL_BATCH poses, a few-op one on pose-independent tables cached per
+    # dtype and device (:meth:`_tables`): at tracking batch sizes every torch op costs about 3 us
+    # and the arithmetic is negligible. Both give the same kinematics to rounding.
     def _kinematics(self, rest_joints: torch.Tensor, pose: torch.Tensor) -> tuple[kin.Kinematics, torch.Tensor]:
         angles = pose @ self.coupling.T.to(pose.dtype)
         E = kin.axis_rotations(self.unit_slot_axes(pose.dtype), angles)
         local = kin.local_rotations(E, self.rotating_slots)
         return kin.forward_kinematics(local, rest_joints, pose[:, :3], self.skeleton_index), E
 
+    def _apply(self, fn, *args, **kwargs):
+        self._table_cache = {}  # .to() / .double() / .cuda(): the tables follow the new buffers
+        return super()._apply(fn, *args, **kwargs)
+
+    def _tables(self, dtype, device) -> _Tables:
+        """Pose-independent tables in ``dtype`` on ``device`` (built once, then cached)."""
+        cache = self.__dict__.setdefault("_table_cache", {})
+        key = (dtype, torch.device(device))
+        if key not in cache:
+            cache[key] = self._build_tables(dtype, key[1])
+        return cache[key]
+
+    def _build_tables(self, dtype, device) -> _Tables:
+        slots = self.rotating_slots  # (R, 3) slot per position of each rotating joint, -1 = none
+        valid = (slots >= 0)[..., None]
+        axes = torch.where(valid, self.unit_slot_axes(torch.float64)[slots.clamp_min(0)], 0.0)  # (R, 3, 3)
+        twist = torch.where(valid, self.coupling[slots.clamp_min(0)].double(), 0.0)  # (R, 3, 31)
+        K = kin.skew(axes.reshape(-1, 3))
+        R, J = slots.shape[0], sk.NUM_JOINTS
+        parent = [-1] * R
+        for members, par in self.skeleton_index.levels[1:]:
+            for m_, p_ in zip(members.tolist(), par.tolist()):
+                parent[m_] = p_
+        eps = torch.zeros(3, 3, 3, dtype=torch.float64)  # eps[k] = [e_k]x, so c @ eps = [c]x
+        eps[0, 2, 1], eps[0, 1, 2], eps[1, 0, 2], eps[1, 2, 0], eps[2, 1, 0], eps[2, 0, 1] = 1, -1, 1, -1, 1, -1
+        trans = torch.zeros(3, sk.NUM_DOF, dtype=torch.float64)
+        trans[[0, 1, 2], [0, 1, 2]] = 1.0  # d x / d root translation = I
+        f = lambda a: a.to(device=device, dtype=dtype).contiguous()  # noqa: E731
+        w = self._rotating_weights_only(dtype).to(device)
+        return _Tables(
+            angle_map=f(twist.reshape(-1, sk.NUM_DOF).T), K=f(K), K2=f(K @ K), axes=f(axes), twist=f(twist),
+            jumps=[a.to(device) for a in kin.doubling_jumps(parent)],
+            parent=torch.tensor([p if p >= 0 else R for p in parent], device=device),
+            subtree=f(self.rotating_subtree), strict=f(self.strict_ancestor_rot), weights=w, weights_T=w.T.contiguous(),
+            eye=torch.eye(4, dtype=dtype, device=device),
+            skew=f(eps.reshape(3, 9)), trans=f(trans), mesh_plan=None, dirs={})
+
+    def _pose(self, rest_joints: torch.Tensor, pose: torch.Tensor, fast: bool = False, small: bool = True) -> _Posing:
+        """Kinematics and skinning transforms of rest joints (B, J, 3) posed by pose (B, 31): the
+        few-op path when ``fast`` (the Jacobians need its slot rotations) or for small batches
+        (``small``), else the level-by-level one."""
+        if fast or (small and pose.shape[0] <= _SMALL_BATCH):
+            return self._pose_small(rest_joints, pose, self._tables(pose.dtype, pose.device))
+        k = self._kinematics(rest_joints, pose)[0]
+        return _Posing(k, self._transforms(k, rest_joints), None, None)
+
+    def _pose_small(self, rest_joints: torch.Tensor, pose: torch.Tensor, t: _Tables) -> _Posing:
+        B, R = pose.shape[0], t.axes.shape[0]
+        E = kin.padded_slot_rotations(pose @ t.angle_map, t.K, t.K2, t.eye[:3, :3]).view(B, R, 3, 3, 3)
+        local = kin.local_skin_transforms(kin.local_from_slots(E), rest_joints.index_select(1, self.rotating),
+                                          pose[:, :3], t.eye)
+        T = kin.compose_to_root(local, t.jumps)  # (B, R + 1, 4, 4), last: identity
+        Sj = T.index_select(1, self.rotation_source)[:, :, :3]  # (B, J, 3, 4): fixed joints follow their source
+        rot = Sj[..., :3].contiguous()
+        pos = (rot @ rest_joints[..., None])[..., 0] + Sj[..., 3]  # g_j = S_src(j) o_j
+        return _Posing(kin.Kinematics(rot, pos), T[:, :R, :3].contiguous(), E, T)
+
     def pose_joints(self, rest_joints: torch.Tensor, pose: torch.Tensor) -> kin.Kinematics:
         """Forward kinematics of explicit rest joints (B, J, 3) with pose (B, 31): global joint
         rotations (B, J, 3, 3) and positions (B, J, 3)."""
         rest_joints, pose = _broadcast(rest_joints, pose)
-        return self._kinematics(rest_joints, pose)[0]
+        return self._pose(rest_joints, pose).kinematics
 
     def _transforms(self, k: kin.Kinematics, joints0: torch.Tensor) -> torch.Tensor:
         """Skinning transforms (B, R, 3, 4) of the rotating joints (a fixed joint's transform equals
@@ -203,15 +265,15 @@ class BodyModel(nn.Module):
         """Joint kinematics (rotations (B, J, 3, 3), positions (B, J, 3)) of rest joints (B|1, J, 3)
         posed by pose (B, 31), and the rotating joints' skinning transforms (B, R, 3, 4) for :meth:`skin`."""
         rest_joints, pose = _broadcast(rest_joints, pose)
-        k = self._kinematics(rest_joints, pose)[0]
-        return k, self._transforms(k, rest_joints)
+        p = self._pose(rest_joints, pose)
+        return p.kinematics, p.transforms
 
     def skin(self, rest_vertices: torch.Tensor, transforms: torch.Tensor,
              vertex_ids: torch.Tensor | None = None) -> torch.Tensor:
         """Linear blend skinning (the one of the package): rest positions (B, V, 3) of vertices
         ``vertex_ids`` (V,) (None: all P) moved by rotating-joint transforms (B, R, 3, 4)
         (:attr:`PosedVertices.transforms`) -> (B, V, 3)."""
-        w = self._rotating_weights_only(transforms.dtype)
+        w = self._tables(transforms.dtype, transforms.device).weights
         return kin.blend_skin(rest_vertices, transforms, w if vertex_ids is None else w[vertex_ids])
 
     def pose_vertices(self, rest_vertices: torch.Tensor, pose: torch.Tensor, vertex_ids: torch.Tensor | None = None,
@@ -231,32 +293,40 @@ class BodyModel(nn.Module):
             rest_joints = self.rest_joints(rest_vertices)
         pose = _broadcast(rest_vertices, pose)[1]
         rest_joints, pose = _broadcast(rest_joints, pose)
-        B = pose.shape[0]
-        rest_v = rest_vertices.expand(B, -1, -1)
-        k, E = self._kinematics(rest_joints, pose)
-        T = self._transforms(k, rest_joints)
-        w = self._rotating_weights_only(pose.dtype)
-        A = kin.blend_transforms(T, w if vertex_ids is None else w[vertex_ids])  # (B, V, 3, 4)
-        v = kin.matvec3(A[..., :3], rest_v) + A[..., 3]
-        n = None
-        if rest_normals is not None:
-            n = kin.matvec3(A[..., :3], rest_normals.expand(B, -1, -1))
-            n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        jac = self._pose_terms(rest_v, rest_joints, k, E, vertex_ids)[0] if jacobian else None
-        return PosedVertices(v, n, k, T, jac)
+        B, V = pose.shape[0], rest_vertices.shape[1]
+        t = self._tables(pose.dtype, pose.device)
+        p = self._pose(rest_joints, pose, fast=jacobian)
+        w = t.weights if vertex_ids is None else t.weights.index_select(0, vertex_ids)  # (V, R)
+        wT = t.weights_T if vertex_ids is None else w.T.contiguous()
+        if not jacobian and B * V > _FEATURE_MAX:  # many poses: blend the transforms (memory B V 12)
+            A = kin.blend_transforms(p.transforms, w)  # (B, V, 3, 4)
+            v = kin.matvec3(A[..., :3], rest_vertices.expand(B, -1, -1)) + A[..., 3]
+            n = None if rest_normals is None else kin.matvec3(A[..., :3], rest_normals.expand(B, -1, -1))
+            n = None if n is None else n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        else:  # v = sum_a w_a S_a [x; 1]: stacked transforms (B, 3, 4R) @ per-vertex features (B|1, 4R, V)
+            feats = _skin_features(wT, rest_vertices, 1.0)
+            v = (_stack_columns(p.transforms) @ feats).transpose(1, 2).contiguous()
+            n = None
+            if rest_normals is not None:
+                n = _stack_columns(p.transforms[..., :3]) @ _skin_features(wT, rest_normals, None)  # (B, 3, V)
+                n = (n / n.norm(dim=1, keepdim=True).clamp_min(1e-12)).transpose(1, 2).contiguous()
+        jac = None
+        if jacobian:
+            H = self._pose_blocks(p, t)[0]
+            jac = (feats.transpose(1, 2) @ H.reshape(B, -1, 3 * sk.NUM_DOF)).view(B, V, 3, sk.NUM_DOF)
+        return PosedVertices(v, n, p.kinematics, p.transforms, jac)
 
-    def _skin(self, rest_vertices: torch.Tensor, joints0: torch.Tensor, k: kin.Kinematics,
-              normals: bool) -> BodyOutput:
-        """Skin rest vertices (B, P, 3) with the kinematics of rest joints (B, J, 3)."""
-        v = self.skin(rest_vertices, self._transforms(k, joints0))
+    def _skin(self, rest_vertices: torch.Tensor, joints0: torch.Tensor, p: _Posing, normals: bool) -> BodyOutput:
+        """Skin rest vertices (B, P, 3) with the posing of their rest joints (B, J, 3)."""
+        v = self.skin(rest_vertices, p.transforms)
         n = kin.vertex_normals(v, self.faces, self.vertex_faces) if normals else torch.zeros_like(v)
-        return BodyOutput(v, n, k.positions, k.rotations)
+        return BodyOutput(v, n, p.kinematics.positions, p.kinematics.rotations)
 
     def pose_rest(self, rest_vertices: torch.Tensor, pose: torch.Tensor, normals: bool = True) -> BodyOutput:
         """Pose explicit rest meshes (B, P, 3) with pose (B, 31)."""
         rest_vertices, pose = _broadcast(rest_vertices, pose)
         joints0 = self.rest_joints(rest_vertices)
-        return self._skin(rest_vertices, joints0, self._kinematics(joints0, pose)[0], normals)
+        return self._skin(rest_vertices, joints0, self._pose(joints0, pose, small=False), normals)
 
     def forward(self, shape: torch.Tensor, pose: torch.Tensor, normals: bool = True) -> BodyOutput:
         return self.pose_rest(self.rest_vertices(shape), pose, normals)
@@ -264,12 +334,12 @@ class BodyModel(nn.Module):
     def joints(self, shape: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
         """Joints-only forward kinematics: posed joints (B, J, 3), no skinning."""
         shape, pose = _broadcast(shape, pose)
-        return self._kinematics(self.shape_rest_joints(shape), pose)[0].positions
+        return self._pose(self.shape_rest_joints(shape), pose).kinematics.positions
 
     def joint_kinematics(self, shape: torch.Tensor, pose: torch.Tensor) -> kin.Kinematics:
         """Global joint rotations (B, J, 3, 3) and positions (B, J, 3)."""
         shape, pose = _broadcast(shape, pose)
-        return self._kinematics(self.shape_rest_joints(shape), pose)[0]
+        return self._pose(self.shape_rest_joints(shape), pose).kinematics
 
     # ----------------------------------------------------------------- Jacobians
     def jacobian(self, shape: torch.Tensor, pose: torch.Tensor, vertex_indices: torch.Tensor | None = None) -> BodyJacobian:
@@ -283,43 +353,20 @@ class BodyModel(nn.Module):
         shape, pose = _broadcast(shape, pose)
         rest = self.rest_vertices(shape)
         joints0 = self.rest_joints(rest)
-        k, E = self._kinematics(joints0, pose)
-        idx = vertex_indices  # None: all vertices
-        jv_pose, jj_pose = self._pose_terms(rest if idx is None else rest[:, idx], joints0, k, E, idx)
-        jv_shape, jj_shape = self._shape_terms(k, idx, shape.shape[-1], pose.dtype)
-        out = self._skin(rest, joints0, k, normals) if posed else None
+        p = self._pose(joints0, pose, fast=True)
+        t = self._tables(pose.dtype, pose.device)
+        jv_pose, jj_pose = self._pose_terms(rest, p, t, vertex_indices)
+        jv_shape, jj_shape = self._shape_terms(p, t, vertex_indices, shape.shape[-1], pose.dtype)
+        out = self._skin(rest, joints0, p, normals) if posed else None
         return out, BodyJacobian(jv_shape, jv_pose, jj_shape, jj_pose)
 
     def pose_jacobian_rest(self, rest_vertices: torch.Tensor, pose: torch.Tensor,
                            vertex_indices: torch.Tensor | None = None) -> BodyJacobian:
         """Pose-only derivatives for explicit rest meshes (B, P, 3) (shape terms are None)."""
         rest_vertices, pose = _broadcast(rest_vertices, pose)
-        joints0 = self.rest_joints(rest_vertices)
-        k, E = self._kinematics(joints0, pose)
-        idx = vertex_indices  # None: all vertices
-        jv, jj = self._pose_terms(rest_vertices if idx is None else rest_vertices[:, idx], joints0, k, E, idx)
+        p = self._pose(self.rest_joints(rest_vertices), pose, fast=True)
+        jv, jj = self._pose_terms(rest_vertices, p, self._tables(pose.dtype, pose.device), vertex_indices)
         return BodyJacobian(None, jv, None, jj)
-
-    def _slot_axes_world(self, k: kin.Kinematics, E: torch.Tensor) -> torch.Tensor:
-        """World axis (B, n, 3) of every rotation slot: R_parent @ (earlier slots of the joint) @ a_s."""
-        B = E.shape[0]
-        eye = torch.eye(3, dtype=E.dtype, device=E.device)
-        Rp = k.rotations[:, self.parents].clone()
-        Rp[:, 0] = eye  # the root's "parent" is the world
-        padded = torch.cat([E, eye.expand(B, 1, 3, 3)], 1)
-        slots = torch.where(self.joint_slots < 0, E.shape[1], self.joint_slots)
-        prefix = [Rp]
-        for pos in range(2):
-            prefix.append(kin.matmul3(prefix[-1], padded[:, slots[:, pos]]))
-        pre = torch.stack(prefix, 2)[:, self.slot_joint, self.slot_pos]  # (B, n, 3, 3)
-        return kin.matvec3(pre, self.unit_slot_axes(E.dtype))
-
-    def _rotating_weights(self, dtype) -> tuple[torch.Tensor, torch.Tensor]:
-        """Skin weights per rotating joint (P, R) and their subtree sums (P, R), summed in dtype."""
-        if dtype == torch.float32:
-            return self.rotating_weights, self.subtree_weight_sum
-        w = self._rotating_weights_only(dtype)
-        return w, w @ self.rotating_subtree.to(dtype)
 
     def _rotating_weights_only(self, dtype) -> torch.Tensor:
         """Skin weights per rotating joint (P, R), summed in dtype."""
@@ -336,70 +383,192 @@ class BodyModel(nn.Module):
         a = self.slot_axes.double()
         return (a / a.norm(dim=-1, keepdim=True)).to(dtype)
 
-    def _pose_terms(self, rest_v, joints0, k, E, idx):
-        """d/d pose of vertices (B, V, 3, 31) and joints (B, J, 3, 31).
+    def _pose_blocks(self, p: _Posing, t: _Tables) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Pose-derivative blocks of the rotating joints: H (B, R, 4, 3, 31), Omega and g x Omega (B, R, 3, 31).
 
-        A slot s rotating joint r about world axis w_s moves a point x skinned to r's
-        subtree by w_s x (x - g_r). Summed over influences and slots and pushed through
-        the coupling C: dv/dq_d = sum_r M_rd (m_r - W_r g_r), with M_rd = sum_{s of r} C_sd [w_s]x,
-        m_r the weighted sum of the vertex moved by each rotating joint of r's subtree,
-        W_r the sum of those weights.
+        Omega[r, :, d] = sum over the slots s of r of C_sd w_s (w_s the slot's world axis): DoF d
+        turns everything below r about its pivot g_r with angular velocity Omega[r, :, d]. A point
+        skinned to rotating joint a sits at y_a = S_a [x; 1] and moves by
+        sum_{r <= a} Omega_r x (y_a - g_r) = -[y_a]x Osub_a + sum_{r <= a} g_r x Omega_r, Osub_a the
+        subtree sum; so the vertex Jacobian is sum_a w_a sum_k [x; 1]_k H[a, k] with
+        H[a, k] = -[S_a[:, k]]x Osub_a (+ the g x Omega sum and d/d translation = I for k = 3).
         """
-        dt = E.dtype
-        B, V = rest_v.shape[:2]
-        R = self.rotating.shape[0]
-        omega = self._slot_axes_world(k, E)  # (B, n, 3)
-        # M[b, c, r, i, d] = sum over the slots s of r: C_sd [w_s]x[i, c]
-        M = torch.einsum("rs,sd,bsic->bcrid", self.slot_of_rotating.to(dt), self.coupling.to(dt), kin.skew(omega))
-        R_rot, pivot = k.rotations[:, self.rotating], k.positions[:, self.rotating]  # (B, R, 3, 3), (B, R, 3)
-        t_rot = pivot - kin.matvec3(R_rot, joints0[:, self.rotating])
-        # With x the rest vertex, m_r = sum_a anc[a, r] w_a (R_a x + t_a), so the whole term is one
-        # product of per-vertex features [w_a x_k, w_a, W_r] (V, 5R) with a pose-only matrix (5R, 3*31).
-        Msub = torch.einsum("ar,bcrid->bcaid", self.rotating_subtree.to(dt), M)
-        N = torch.einsum("back,bcaid->bakid", R_rot, Msub)  # (B, R, 3, 3, 31)
-        u = torch.einsum("bac,bcaid->baid", t_rot, Msub)  # (B, R, 3, 31)
-        Mg = torch.einsum("brc,bcrid->brid", pivot, M)  # (B, R, 3, 31)
-        G = torch.cat([N.reshape(B, 3 * R, -1), u.reshape(B, R, -1), -Mg.reshape(B, R, -1)], 1)
-        full = idx is None  # vertex ids (V,), or None for all vertices
-        w, wsub = self._rotating_weights(dt)
-        w, wsub = (w, wsub) if full else (w[idx], wsub[idx])  # (V, R) each
-        feats = torch.cat([(w[:, :, None] * rest_v[:, :, None]).reshape(B, V, 3 * R),
-                           w.expand(B, V, R), wsub.expand(B, V, R)], -1)  # (B, V, 5R)
-        jv = (feats @ G).reshape(B, V, 3, sk.NUM_DOF)
-        eye = torch.eye(3, dtype=dt, device=E.device)
-        jv[..., :3] = w.sum(-1)[None, :, None, None] * eye  # sum of weights: 1 up to the data's rounding
-        rj = (k.positions[:, :, None] - pivot[:, None]) * self.strict_ancestor_rot[None, ..., None]
-        jj = torch.einsum("bjrc,bcrid->bjid", rj, M)
-        jj[..., :3] = eye
-        return jv, jj
+        B, R = p.transforms.shape[:2]
+        Rr = p.transforms[..., :3]  # (B, R, 3, 3) global rotations
+        g = p.kinematics.positions.index_select(1, self.rotating)  # (B, R, 3) pivots
+        omega = Rr @ (kin.local_slot_axes(p.E, t.axes) @ t.twist)  # (B, R, 3, 31)
+        g_x_omega = (g @ t.skew).view(B, R, 3, 3) @ omega
+        osub = (t.subtree @ omega.reshape(B, R, -1)).view(B, R, 1, 3, -1)
+        H = -(p.transforms.transpose(-1, -2) @ t.skew).view(B, R, 4, 3, 3) @ osub  # (B, R, 4, 3, 31)
+        H[:, :, 3] += (t.subtree @ g_x_omega.reshape(B, R, -1)).view(B, R, 3, -1) + t.trans
+        return H, omega, g_x_omega
 
-    def _shape_terms(self, k: kin.Kinematics, idx: torch.Tensor | None, S: int, dtype):
+    def _pose_terms(self, rest_v: torch.Tensor, p: _Posing, t: _Tables, idx: torch.Tensor | None):
+        """d/d pose of vertices ``idx`` (B, V, 3, 31) (rest_v (B|1, P, 3) the whole rest mesh) and of
+        all joints (B, J, 3, 31), from the blocks of :meth:`_pose_blocks`."""
+        pose_shape = p.kinematics.positions.shape[:2]
+        B, J = pose_shape
+        H, omega, g_x_omega = self._pose_blocks(p, t)
+        H = H.reshape(B, -1, 4, 3 * sk.NUM_DOF)
+        if idx is None:
+            jv = self._mesh_pose_jacobian(rest_v, H, t)
+        else:
+            feats = _skin_features(t.weights.index_select(0, idx).T.contiguous(), rest_v.index_select(1, idx), 1.0)
+            jv = feats.transpose(1, 2) @ H.reshape(B, -1, 3 * sk.NUM_DOF)
+        # joint j: sum over rotating strict ancestors r of Omega_r x (g_j - g_r), + I for the translation
+        g = p.kinematics.positions
+        os_ = (t.strict @ omega.reshape(B, -1, 3 * sk.NUM_DOF)).view(B, J, 3, -1)
+        jj = (t.strict @ g_x_omega.reshape(B, -1, 3 * sk.NUM_DOF)).view(B, J, 3, -1) + t.trans
+        jj = jj - (g @ t.skew).view(*pose_shape, 3, 3) @ os_
+        return jv.view(B, -1, 3, sk.NUM_DOF), jj
+
+    def _mesh_pose_jacobian(self, rest_v: torch.Tensor, H: torch.Tensor, t: _Tables) -> torch.Tensor:
+        """Pose Jacobian (B, P, 93) of the whole mesh with the skin's sparsity: most vertices have one
+        or two rotating influences, so vertices are grouped by influence set (see :func:`_skin_groups`)
+        and each group multiplies only its joints' blocks of H (B, R, 4, 93)."""
+        plan = t.mesh_plan
+        if plan is None:
+            plan = self._tables(t.weights.dtype, t.weights.device)._replace(mesh_plan=_mesh_plan(t.weights))
+            self.__dict__["_table_cache"][(t.weights.dtype, t.weights.device)] = plan
+            plan = plan.mesh_plan
+        entry_vertex, entry_weight, joint_index, groups, inverse = plan
+        B = H.shape[0]
+        F = rest_v.index_select(1, entry_vertex)
+        F = torch.cat([F, torch.ones_like(F[..., :1])], -1) * entry_weight[:, None]  # (B|1, E, 4)
+        Hj = H.index_select(1, joint_index)
+        out = [F[:, e:e + n * s].reshape(F.shape[0], n, 4 * s) @ Hj[:, j:j + s].reshape(B, 4 * s, -1)
+               for e, n, s, j in groups]
+        return torch.cat(out, 1).index_select(1, inverse)
+
+    def _dirs_T(self, t: _Tables, S: int) -> torch.Tensor:
+        """Shape directions (3, S, P) of the first S components, coordinate-major (cached)."""
+        if S not in t.dirs:
+            t.dirs[S] = self.shape_dirs[:S].to(t.weights.dtype).permute(2, 0, 1).contiguous()
+        return t.dirs[S]
+
+    def _shape_terms(self, p: _Posing, t: _Tables, idx: torch.Tensor | None, S: int, dtype):
         """d/d shape of vertices (B, V, 3, S) and joints (B, J, 3, S).
 
-        Rest vertices move by D_s, rest joints by dO_s (regressed); the joint positions'
-        derivative dg follows the same placement recursion as the positions, and a
-        vertex moves by sum_a w_a (R_a D_s + dt_a) over the rotating joints a, with
-        t_a = g_a - R_a o_a the translation of a's skinning transform.
+        Rest vertices move by D_s, rest joints by dO_s (regressed). The skinning translation of
+        rotating joint a is t_a = sum_{r <= a} (R_parent(r) - R_r) o_r (+ the root translation),
+        linear in the rest joints; a joint sits at R_src o_j + t_src and a vertex at
+        sum_a w_a (R_a x + t_a).
         """
         D = self.shape_dirs[:S].to(dtype)  # (S, P, 3)
         dO = self.joint_dirs[:S] if dtype == torch.float32 else self._regress(D)  # (S, J, 3)
-        B, J = k.rotations.shape[:2]
-        R_rot = k.rotations[:, self.rotating]  # global rotations of the rotating joints
-        R_rep = R_rot.repeat_interleave(S, 0) if B > 1 else R_rot.expand(S, -1, -1, -1)
-        dO_b = dO.repeat(B, 1, 1)  # (B*S, J, 3), batch-major
-        dg = kin.place_joints(R_rep, dO_b, dO_b[:, int(self.rotating[0])], self.skeleton_index)
-        dg = dg.reshape(B, S, J, 3).permute(0, 2, 3, 1)  # (B, J, 3, S)
-        dO_rot = dO[:, self.rotating].permute(1, 2, 0)  # (R, 3, S)
-        dt_rot = dg[:, self.rotating] - R_rot @ dO_rot  # (B, R, 3, S)
-        full = idx is None  # vertex ids (V,), or None for all vertices
-        w = self._rotating_weights_only(dtype)
-        w = w if full else w[idx]  # (V, R)
-        Rbar = (w @ R_rot.reshape(B, -1, 9)).reshape(B, -1, 3, 3)  # (B, V, 3, 3)
-        Dv = (D if full else D[:, idx]).permute(1, 2, 0)  # (V, 3, S)
-        jv = (w @ dt_rot.reshape(B, -1, 3 * S)).reshape(B, -1, 3, S)
+        B = p.transforms.shape[0]
+        Rr = p.transforms[..., :3]
+        Q = p.T.index_select(1, t.parent)[..., :3, :3] - Rr  # (B, R, 3, 3); the root's parent is I
+        dt = t.subtree @ (Q @ dO.index_select(1, self.rotating).permute(1, 2, 0)).reshape(B, -1, 3 * S)
+        dg = p.kinematics.rotations @ dO.permute(1, 2, 0) + dt.index_select(1, self.rotation_source).view(B, -1, 3, S)
+        # vertices, in coordinate-major layout (long rows): jv[i, s, v] = sum_c Rbar[v, i, c] D[c, s, v] + dt
+        wT = t.weights_T if idx is None else t.weights.index_select(0, idx).T.contiguous()  # (R, V)
+        DT = self._dirs_T(t, S) if idx is None else D.index_select(1, idx).permute(2, 0, 1)  # (3, S, V)
+        Rbar = (Rr.reshape(B, -1, 9).transpose(1, 2) @ wT).view(B, 3, 3, 1, -1)  # (B, 3, 3, 1, V)
+        jv = (dt.transpose(1, 2) @ wT).view(B, 3, S, -1)
         for c in range(3):
-            jv = jv + Rbar[..., c, None] * Dv[None, :, None, c]
+            jv = torch.addcmul(jv, Rbar[:, :, c], DT[c])
+        jv = jv.permute(0, 3, 1, 2).contiguous()  # (B, V, 3, S)
         return jv, dg
+
+
+_SMALL_BATCH = 64  # up to this many poses, the few-op forward kinematics of _pose_small
+_FEATURE_MAX = 1 << 14  # up to this many posed vertices B V without Jacobian, skin by features
+
+
+class _Tables(NamedTuple):
+    """Pose-independent tables of one dtype and device (R rotating joints, 3 slots each, padded
+    with zero axes and zero coupling: a padded slot is exactly the identity)."""
+
+    angle_map: torch.Tensor  # (31, 3R): slot angles = pose @ angle_map
+    K: torch.Tensor  # (3R, 3, 3) cross-product matrices of the slot axes
+    K2: torch.Tensor  # (3R, 3, 3) K @ K
+    axes: torch.Tensor  # (R, 3, 3) unit axis of slot k of joint r in row k
+    twist: torch.Tensor  # (R, 3, 31) coupling of slot k of joint r
+    jumps: list  # pointer-doubling ancestor tables (R + 1,) each
+    parent: torch.Tensor  # (R,) parent position, R for the root (an identity transform)
+    subtree: torch.Tensor  # (R, R) [a, r] = 1 when r is an ancestor-or-self of a
+    strict: torch.Tensor  # (J, R) [j, r] = 1 when rotating r is a strict ancestor of joint j
+    weights: torch.Tensor  # (P, R) skin weights per rotating joint
+    weights_T: torch.Tensor  # (R, P) the same, transposed
+    eye: torch.Tensor  # (4, 4) identity
+    skew: torch.Tensor  # (3, 9): (c @ skew).view(3, 3) = [c]x
+    trans: torch.Tensor  # (3, 31) d point / d root translation
+    mesh_plan: tuple | None  # whole-mesh Jacobian groups (built on first use)
+    dirs: dict  # S -> shape directions (3, S, P) (filled on first use)
+
+
+class _Posing(NamedTuple):
+    """One posing: kinematics (all J joints), transforms (B, R, 3, 4) skinning transforms of the
+    rotating joints; from the small-batch path also E (B, R, 3, 3, 3) slot rotations and T
+    (B, R + 1, 4, 4) the homogeneous transforms (last: identity)."""
+
+    kinematics: kin.Kinematics
+    transforms: torch.Tensor
+    E: torch.Tensor | None
+    T: torch.Tensor | None
+
+
+def _skin_features(wT: torch.Tensor, points: torch.Tensor, last: float | None) -> torch.Tensor:
+    """Per-vertex features (B, 4R, V) [w_a x; w_a] (``last`` = 1) or (B, 3R, V) [w_a x] (None) of
+    weights wT (R, V) (contiguous) and points (B, V, 3), rows ordered (a, k): stacked transforms
+    (:func:`_stack_columns`) @ features = blended transforms applied to the points. Vertex-minor,
+    so that the broadcast product runs over long rows (a vertex-major (V, R, 4) one is 4x slower)."""
+    pts = points.transpose(1, 2)
+    pts = pts.contiguous() if last is None else torch.nn.functional.pad(pts, (0, 0, 0, 1), value=last)
+    return (wT[None, :, None] * pts[:, None]).view(pts.shape[0], -1, wT.shape[1])
+
+
+def _stack_columns(S: torch.Tensor) -> torch.Tensor:
+    """Transforms S (B, R, 3, c) side by side (B, 3, R c), columns ordered (a, k)."""
+    return S.permute(0, 2, 1, 3).reshape(S.shape[0], 3, -1)
+
+
+def _skin_groups(mask: torch.Tensor, overhead: float = 500.0) -> list[tuple[list[int], list[int]]]:
+    """Group vertices by their set of rotating influences (mask (P, R) bool) for the sparse mesh
+    Jacobian: (joints, vertices) per group. Exact sets first; then two groups are merged (the
+    union of their joints) while that lowers the estimated cost, ``overhead`` + vertices x joints
+    per group (a product costs about as much as 500 vertex-joint blocks of 4 x 93)."""
+    sets: dict[int, list[int]] = {}
+    for v, row in enumerate(mask.tolist()):
+        sets.setdefault(sum(1 << r for r, x in enumerate(row) if x), []).append(v)
+    groups = [[bits, verts] for bits, verts in sets.items()]
+    cost = lambda bits, n: overhead + n * bin(bits).count("1")  # noqa: E731
+    while len(groups) > 1:
+        best = None
+        for i in range(len(groups)):
+            for j in range(i + 1, len(groups)):
+                (bi, vi), (bj, vj) = groups[i], groups[j]
+                gain = cost(bi, len(vi)) + cost(bj, len(vj)) - cost(bi | bj, len(vi) + len(vj))
+                if best is None or gain > best[0]:
+                    best = (gain, i, j)
+        if best[0] <= 0:
+            break
+        _, i, j = best
+        groups[i] = [groups[i][0] | groups[j][0], groups[i][1] + groups[j][1]]
+        del groups[j]
+    R = mask.shape[1]
+    return [([r for r in range(R) if bits >> r & 1], verts) for bits, verts in groups]
+
+
+def _mesh_plan(weights: torch.Tensor) -> tuple:
+    """Index tables of :meth:`BodyModel._mesh_pose_jacobian` for weights (P, R): entry vertices (E,),
+    entry weights (E,), joints of the groups (sum s,), groups (entry offset, vertices n, joints s,
+    joint offset), and the inverse of the groups' vertex order (P,)."""
+    groups = _skin_groups((weights != 0).cpu())
+    ev, ej, joints, spec, order = [], [], [], [], []
+    for js, verts in groups:
+        spec.append((len(ev), len(verts), len(js), len(joints)))
+        for v in verts:
+            ev += [v] * len(js)
+            ej += js
+        joints += js
+        order += verts
+    dev = weights.device
+    ev_t, ej_t = torch.tensor(ev, device=dev), torch.tensor(ej, device=dev)
+    inverse = torch.empty(len(order), dtype=torch.long)
+    inverse[torch.tensor(order)] = torch.arange(len(order))
+    return ev_t, weights[ev_t, ej_t], torch.tensor(joints, device=dev), spec, inverse.to(dev)
 
 
 def _broadcast(a: torch.Tensor, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -1,0 +1,126 @@
+"""Slow twin of the body model's pose path: the formulation before the small-batch fast path
+(issue #19), kept verbatim as a reference: broadcast forward kinematics level by level, slot
+axes from prefix products, dense pose Jacobian over all rotating joints, shape Jacobian through
+:func:`kinematics.place_joints`. Only public buffers of the model are read."""
+
+from __future__ import annotations
+
+import torch
+
+from torchtrack.body import kinematics as kin
+from torchtrack.body import skeleton as sk
+
+
+def regress(m, vertices):
+    return (vertices[:, m.regressor_vertices] * m.regressor_weights[..., None]).sum(2)
+
+
+def rotating_weights(m, dtype):
+    src = m.rotation_source[m.skin_joints]
+    rows = torch.arange(m.num_vertices)[:, None].expand_as(src)
+    return torch.zeros(m.num_vertices, m.rotating.shape[0], dtype=dtype).index_put_(
+        (rows, src), m.skin_weights.to(dtype), accumulate=True)
+
+
+def kinematics(m, rest_joints, pose):
+    angles = pose @ m.coupling.T.to(pose.dtype)
+    E = kin.axis_rotations(m.unit_slot_axes(pose.dtype), angles)
+    local = kin.local_rotations(E, m.rotating_slots)
+    return kin.forward_kinematics(local, rest_joints, pose[:, :3], m.skeleton_index), E
+
+
+def transforms(m, k, joints0):
+    rot = m.rotating
+    return kin.skinning_transforms(kin.Kinematics(k.rotations[:, rot], k.positions[:, rot]), joints0[:, rot])
+
+
+def slot_axes_world(m, k, E):
+    B = E.shape[0]
+    eye = torch.eye(3, dtype=E.dtype)
+    Rp = k.rotations[:, m.parents].clone()
+    Rp[:, 0] = eye
+    padded = torch.cat([E, eye.expand(B, 1, 3, 3)], 1)
+    slots = torch.where(m.joint_slots < 0, E.shape[1], m.joint_slots)
+    prefix = [Rp]
+    for pos in range(2):
+        prefix.append(kin.matmul3(prefix[-1], padded[:, slots[:, pos]]))
+    pre = torch.stack(prefix, 2)[:, m.slot_joint, m.slot_pos]
+    return kin.matvec3(pre, m.unit_slot_axes(E.dtype))
+
+
+def pose_terms(m, rest_v, joints0, k, E, idx):
+    dt = E.dtype
+    B, V = rest_v.shape[:2]
+    R = m.rotating.shape[0]
+    omega = slot_axes_world(m, k, E)
+    M = torch.einsum("rs,sd,bsic->bcrid", m.slot_of_rotating.to(dt), m.coupling.to(dt), kin.skew(omega))
+    R_rot, pivot = k.rotations[:, m.rotating], k.positions[:, m.rotating]
+    t_rot = pivot - kin.matvec3(R_rot, joints0[:, m.rotating])
+    Msub = torch.einsum("ar,bcrid->bcaid", m.rotating_subtree.to(dt), M)
+    N = torch.einsum("back,bcaid->bakid", R_rot, Msub)
+    u = torch.einsum("bac,bcaid->baid", t_rot, Msub)
+    Mg = torch.einsum("brc,bcrid->brid", pivot, M)
+    G = torch.cat([N.reshape(B, 3 * R, -1), u.reshape(B, R, -1), -Mg.reshape(B, R, -1)], 1)
+    w = rotating_weights(m, dt)
+    wsub = w @ m.rotating_subtree.to(dt)
+    w, wsub = (w, wsub) if idx is None else (w[idx], wsub[idx])
+    feats = torch.cat([(w[:, :, None] * rest_v[:, :, None]).reshape(B, V, 3 * R),
+                       w.expand(B, V, R), wsub.expand(B, V, R)], -1)
+    jv = (feats @ G).reshape(B, V, 3, sk.NUM_DOF)
+    eye = torch.eye(3, dtype=dt)
+    jv[..., :3] = w.sum(-1)[None, :, None, None] * eye
+    rj = (k.positions[:, :, None] - pivot[:, None]) * m.strict_ancestor_rot[None, ..., None]
+    jj = torch.einsum("bjrc,bcrid->bjid", rj, M)
+    jj[..., :3] = eye
+    return jv, jj
+
+
+def shape_terms(m, k, idx, S, dtype):
+    D = m.shape_dirs[:S].to(dtype)
+    dO = regress(m, D)
+    B, J = k.rotations.shape[:2]
+    R_rot = k.rotations[:, m.rotating]
+    R_rep = R_rot.repeat_interleave(S, 0) if B > 1 else R_rot.expand(S, -1, -1, -1)
+    dO_b = dO.repeat(B, 1, 1)
+    dg = kin.place_joints(R_rep, dO_b, dO_b[:, int(m.rotating[0])], m.skeleton_index)
+    dg = dg.reshape(B, S, J, 3).permute(0, 2, 3, 1)
+    dO_rot = dO[:, m.rotating].permute(1, 2, 0)
+    dt_rot = dg[:, m.rotating] - R_rot @ dO_rot
+    w = rotating_weights(m, dtype)
+    w = w if idx is None else w[idx]
+    Rbar = (w @ R_rot.reshape(B, -1, 9)).reshape(B, -1, 3, 3)
+    Dv = (D if idx is None else D[:, idx]).permute(1, 2, 0)
+    jv = (w @ dt_rot.reshape(B, -1, 3 * S)).reshape(B, -1, 3, S)
+    for c in range(3):
+        jv = jv + Rbar[..., c, None] * Dv[None, :, None, c]
+    return jv, dg
+
+
+def pose_vertices(m, rest_vertices, pose, vertex_ids, rest_joints, rest_normals=None, jacobian=True):
+    """(vertices (B, V, 3), normals or None, kinematics, transforms (B, R, 3, 4), jacobian or None)."""
+    B = max(rest_vertices.shape[0], rest_joints.shape[0], pose.shape[0])
+    pose, rest_joints, rest_v = pose.expand(B, -1), rest_joints.expand(B, -1, -1), rest_vertices.expand(B, -1, -1)
+    k, E = kinematics(m, rest_joints, pose)
+    T = transforms(m, k, rest_joints)
+    w = rotating_weights(m, pose.dtype)
+    A = kin.blend_transforms(T, w if vertex_ids is None else w[vertex_ids])
+    v = kin.matvec3(A[..., :3], rest_v) + A[..., 3]
+    n = None
+    if rest_normals is not None:
+        n = kin.matvec3(A[..., :3], rest_normals.expand(B, -1, -1))
+        n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    jac = pose_terms(m, rest_v, rest_joints, k, E, vertex_ids)[0] if jacobian else None
+    return v, n, k, T, jac
+
+
+def forward_with_jacobian(m, shape, pose, idx=None):
+    """(vertices (B, P, 3), joints, jv_shape, jv_pose, jj_shape, jj_pose)."""
+    B = max(shape.shape[0], pose.shape[0])
+    shape, pose = shape.expand(B, -1), pose.expand(B, -1)
+    rest = m.template + torch.einsum("bs,spc->bpc", shape, m.shape_dirs[:shape.shape[-1]].to(shape.dtype))
+    joints0 = regress(m, rest)
+    k, E = kinematics(m, joints0, pose)
+    jv_pose, jj_pose = pose_terms(m, rest if idx is None else rest[:, idx], joints0, k, E, idx)
+    jv_shape, jj_shape = shape_terms(m, k, idx, shape.shape[-1], pose.dtype)
+    v = kin.blend_skin(rest, transforms(m, k, joints0), rotating_weights(m, pose.dtype))
+    return v, k.positions, jv_shape, jv_pose, jj_shape, jj_pose
