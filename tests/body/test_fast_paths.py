@@ -98,19 +98,17 @@ def test_small_and_large_batch_kinematics_agree(body_model64):
     assert B * len(ids) > body_model_module._FEATURE_MAX and rel(out.vertices, v) < 1e-13
 
 
-def test_mesh_groups_cover_every_influence(body_model):
-    """The sparse whole-mesh Jacobian's groups hold every vertex once and every one of its
-    rotating influences."""
+def test_mesh_runs_cover_every_influence(body_model):
+    """The sparse whole-mesh Jacobian's runs tile the vertices in order and hold every rotating
+    influence of their vertices."""
     w = body_model.rotating_weights
-    groups = body_model_module._skin_groups(w != 0)
-    seen = torch.zeros(w.shape[0], dtype=torch.long)
-    for joints, verts in groups:
-        v = torch.tensor(verts)
-        seen[v] += 1
+    segments = body_model_module._skin_segments(w != 0)
+    assert segments[0][0] == 0 and segments[-1][1] == w.shape[0]
+    assert all(a[1] == b[0] for a, b in zip(segments, segments[1:]))
+    for start, end, joints in segments:
         outside = torch.ones(w.shape[1], dtype=torch.bool)
         outside[joints] = False
-        assert (w[v][:, outside] == 0).all()
-    assert (seen == 1).all()
+        assert (w[start:end][:, outside] == 0).all()
 
 
 def test_tables_follow_device_and_dtype_changes(body_model):

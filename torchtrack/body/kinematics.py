@@ -247,8 +247,10 @@ def ancestor_matrix(parents: tuple[int, ...]) -> torch.Tensor:
 
 # ----------------------------------------------------------------------------------------------
 # Small-batch forward kinematics. At tracking batch sizes every torch op costs about 3 us while
-# the arithmetic is negligible, so these forms minimise the number of ops (``@`` on stacked 3x3
-# and 4x4 blocks, pointer doubling instead of a loop over tree levels). Large batches keep
+# the arithmetic is negligible, so these forms minimise the number of ops: every rotation slot is
+# a node of the kinematic tree (so the world axis of every slot comes out of the same pass), all
+# slot rotations in one Rodrigues call, 4x4 homogeneous transforms composed by pointer doubling
+# (log2 of the depth rounds instead of a loop over tree levels). Large batches keep
 # :func:`local_rotations` / :func:`forward_kinematics` (broadcast products are faster there).
 
 def padded_slot_rotations(angles: torch.Tensor, K: torch.Tensor, K2: torch.Tensor, eye: torch.Tensor) -> torch.Tensor:
@@ -260,32 +262,13 @@ def padded_slot_rotations(angles: torch.Tensor, K: torch.Tensor, K2: torch.Tenso
     return s * K + cm * K2 + eye
 
 
-def local_from_slots(E: torch.Tensor) -> torch.Tensor:
-    """Local rotations (B, R, 3, 3) from three slot rotations per joint E (B, R, 3, 3, 3),
-    applied in slot order: L = E_0 @ E_1 @ E_2 (padding slots are identities)."""
-    return E[:, :, 0] @ E[:, :, 1] @ E[:, :, 2]
-
-
-def local_slot_axes(E: torch.Tensor, axes: torch.Tensor) -> torch.Tensor:
-    """Slot axes expressed in the joint's posed frame, as columns (B, R, 3, 3).
-
-    The world axis of slot k of joint r is R_parent E_0..E_{k-1} a_k; since E_k a_k = a_k it
-    equals R_r l_k with l_2 = a_2, l_1 = E_2^T a_1, l_0 = E_2^T E_1^T a_0 (R_r = R_parent E_0 E_1 E_2).
-    E (B, R, 3, 3, 3) slot rotations; axes (R, 3, 3) unit axis of slot k in row k (zero for padding).
-    """
-    E1t, E2t = E[:, :, 1].transpose(-1, -2), E[:, :, 2].transpose(-1, -2)
-    v0 = E1t @ axes[:, 0, :, None]  # (B, R, 3, 1)
-    l01 = E2t @ torch.cat([v0, axes[:, 1, :, None].expand_as(v0)], -1)  # (B, R, 3, 2)
-    return torch.cat([l01, axes[:, 2, :, None].expand_as(v0)], -1)
-
-
 def local_skin_transforms(L: torch.Tensor, o_rot: torch.Tensor, translation: torch.Tensor,
                           eye: torch.Tensor) -> torch.Tensor:
-    """Homogeneous local skinning transforms (B, R + 1, 4, 4) with a final identity (the parent of
-    the root for :func:`compose_to_root`).
+    """Homogeneous local skinning transforms (B, N + 1, 4, 4) of N nodes with a final identity (the
+    parent of the root for :func:`compose_to_root`).
 
-    Joint r rotates about its rest position: x -> L_r (x - o_r) + o_r; the root (position 0) also
-    translates by ``translation`` (B, 3). L (B, R, 3, 3); o_rot (B, R, 3) rest positions; eye (4, 4).
+    Node r rotates about its rest pivot: x -> L_r (x - o_r) + o_r; the root (node 0) also
+    translates by ``translation`` (B, 3). L (B, N, 3, 3); o_rot (B, N, 3) pivots; eye (4, 4).
     The global skinning transform of r is the product of these along its path to the root.
     """
     B, R = L.shape[:2]
@@ -297,8 +280,8 @@ def local_skin_transforms(L: torch.Tensor, o_rot: torch.Tensor, translation: tor
 
 
 def compose_to_root(T: torch.Tensor, jumps: list[torch.Tensor]) -> torch.Tensor:
-    """Global transforms by pointer doubling: T (B, R + 1, 4, 4) local transforms (last: identity);
-    jumps[i] (R + 1,) the 2^i-th ancestor of each position (R past the root). After the rounds,
+    """Global transforms by pointer doubling: T (B, N + 1, 4, 4) local transforms (last: identity);
+    jumps[i] (N + 1,) the 2^i-th ancestor of each node (N past the root), log2(depth) rounds. After the rounds,
     T_r = T_root @ ... @ T_parent @ T_r for every r (products associate differently from a
     sequential pass, so results agree to rounding)."""
     for a in jumps:
@@ -307,7 +290,7 @@ def compose_to_root(T: torch.Tensor, jumps: list[torch.Tensor]) -> torch.Tensor:
 
 
 def doubling_jumps(parent: list[int]) -> list[torch.Tensor]:
-    """Ancestor tables for :func:`compose_to_root`: parent[r] (R,) with -1 at the root."""
+    """Ancestor tables for :func:`compose_to_root`: parent[r] (N,) with -1 at the root(s)."""
     R = len(parent)
     a = [p if p >= 0 else R for p in parent] + [R]
     jumps = []

@@ -215,6 +215,11 @@ class BodyModel(nn.Module):
         for members, par in self.skeleton_index.levels[1:]:
             for m_, p_ in zip(members.tolist(), par.tolist()):
                 parent[m_] = p_
+        # FK runs over 3R slot nodes: node 3r + k rotates by slot k of rotating joint r about o_r; its
+        # parent is the previous slot of r, or the last slot of r's parent (-1: the world)
+        node_parent = [3 * r + k - 1 if k else (3 * parent[r] + 2 if parent[r] >= 0 else -1)
+                       for r in range(R) for k in range(3)]
+        last = [3 * r + 2 for r in range(R)] + [3 * R]  # a joint's transform: its last slot; 3R = identity
         eps = torch.zeros(3, 3, 3, dtype=torch.float64)  # eps[k] = [e_k]x, so c @ eps = [c]x
         eps[0, 2, 1], eps[0, 1, 2], eps[1, 0, 2], eps[1, 2, 0], eps[2, 1, 0], eps[2, 0, 1] = 1, -1, 1, -1, 1, -1
         trans = torch.zeros(3, sk.NUM_DOF, dtype=torch.float64)
@@ -223,8 +228,11 @@ class BodyModel(nn.Module):
         w = self._rotating_weights_only(dtype).to(device)
         return _Tables(
             angle_map=f(twist.reshape(-1, sk.NUM_DOF).T), K=f(K), K2=f(K @ K), axes=f(axes), twist=f(twist),
-            jumps=[a.to(device) for a in kin.doubling_jumps(parent)],
-            parent=torch.tensor([p if p >= 0 else R for p in parent], device=device),
+            jumps=[a.to(device) for a in kin.doubling_jumps(node_parent)],
+            last_slot=torch.tensor(last[:R], device=device),
+            joint_node=torch.tensor(last[:R], device=device)[self.rotation_source],
+            slot_joint=torch.tensor(self.rotating.tolist(), device=device).repeat_interleave(3),
+            parent=torch.tensor([last[p] for p in parent], device=device),
             subtree=f(self.rotating_subtree), strict=f(self.strict_ancestor_rot), weights=w, weights_T=w.T.contiguous(),
             eye=torch.eye(4, dtype=dtype, device=device),
             skew=f(eps.reshape(3, 9)), trans=f(trans), mesh_plan=None, dirs={})
@@ -236,18 +244,16 @@ class BodyModel(nn.Module):
         if fast or (small and pose.shape[0] <= _SMALL_BATCH):
             return self._pose_small(rest_joints, pose, self._tables(pose.dtype, pose.device))
         k = self._kinematics(rest_joints, pose)[0]
-        return _Posing(k, self._transforms(k, rest_joints), None, None)
+        return _Posing(k, self._transforms(k, rest_joints), None)
 
     def _pose_small(self, rest_joints: torch.Tensor, pose: torch.Tensor, t: _Tables) -> _Posing:
-        B, R = pose.shape[0], t.axes.shape[0]
-        E = kin.padded_slot_rotations(pose @ t.angle_map, t.K, t.K2, t.eye[:3, :3]).view(B, R, 3, 3, 3)
-        local = kin.local_skin_transforms(kin.local_from_slots(E), rest_joints.index_select(1, self.rotating),
-                                          pose[:, :3], t.eye)
-        T = kin.compose_to_root(local, t.jumps)  # (B, R + 1, 4, 4), last: identity
-        Sj = T.index_select(1, self.rotation_source)[:, :, :3]  # (B, J, 3, 4): fixed joints follow their source
+        E = kin.padded_slot_rotations(pose @ t.angle_map, t.K, t.K2, t.eye[:3, :3])  # (B, 3R, 3, 3)
+        local = kin.local_skin_transforms(E, rest_joints.index_select(1, t.slot_joint), pose[:, :3], t.eye)
+        G = kin.compose_to_root(local, t.jumps)  # (B, 3R + 1, 4, 4) global transforms of the slot nodes
+        Sj = G.index_select(1, t.joint_node)[:, :, :3]  # (B, J, 3, 4): fixed joints follow their source
         rot = Sj[..., :3].contiguous()
         pos = (rot @ rest_joints[..., None])[..., 0] + Sj[..., 3]  # g_j = S_src(j) o_j
-        return _Posing(kin.Kinematics(rot, pos), T[:, :R, :3].contiguous(), E, T)
+        return _Posing(kin.Kinematics(rot, pos), G.index_select(1, t.last_slot)[:, :, :3].contiguous(), G)
 
     def pose_joints(self, rest_joints: torch.Tensor, pose: torch.Tensor) -> kin.Kinematics:
         """Forward kinematics of explicit rest joints (B, J, 3) with pose (B, 31): global joint
@@ -305,11 +311,12 @@ class BodyModel(nn.Module):
             n = None if n is None else n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         else:  # v = sum_a w_a S_a [x; 1]: stacked transforms (B, 3, 4R) @ per-vertex features (B|1, 4R, V)
             feats = _skin_features(wT, rest_vertices, 1.0)
-            v = (_stack_columns(p.transforms) @ feats).transpose(1, 2).contiguous()
+            v = _times_features(_stack_columns(p.transforms), feats).transpose(1, 2).contiguous()
             n = None
             if rest_normals is not None:
-                n = _stack_columns(p.transforms[..., :3]) @ _skin_features(wT, rest_normals, None)  # (B, 3, V)
-                n = (n / n.norm(dim=1, keepdim=True).clamp_min(1e-12)).transpose(1, 2).contiguous()
+                n = _times_features(_stack_columns(p.transforms[..., :3]), _skin_features(wT, rest_normals, None))
+                # |n| over the coordinate dim; torch's norm over a non-last dim is ~10x slower
+                n = (n / n.square().sum(1, keepdim=True).clamp_min(1e-24).sqrt()).transpose(1, 2).contiguous()
         jac = None
         if jacobian:
             H = self._pose_blocks(p, t)[0]
@@ -396,7 +403,9 @@ class BodyModel(nn.Module):
         B, R = p.transforms.shape[:2]
         Rr = p.transforms[..., :3]  # (B, R, 3, 3) global rotations
         g = p.kinematics.positions.index_select(1, self.rotating)  # (B, R, 3) pivots
-        omega = Rr @ (kin.local_slot_axes(p.E, t.axes) @ t.twist)  # (B, R, 3, 31)
+        # slot k of joint r turns about its world axis G_(r,k) a_k (= G_(r,k-1) a_k: E_k a_k = a_k)
+        axes = (p.G[:, :-1, :3, :3] * t.axes.view(-1, 1, 3)).sum(-1)  # (B, 3R, 3)
+        omega = axes.view(B, R, 3, 3).transpose(-1, -2) @ t.twist  # (B, R, 3, 31)
         g_x_omega = (g @ t.skew).view(B, R, 3, 3) @ omega
         osub = (t.subtree @ omega.reshape(B, R, -1)).view(B, R, 1, 3, -1)
         H = -(p.transforms.transpose(-1, -2) @ t.skew).view(B, R, 4, 3, 3) @ osub  # (B, R, 4, 3, 31)
@@ -424,21 +433,21 @@ class BodyModel(nn.Module):
 
     def _mesh_pose_jacobian(self, rest_v: torch.Tensor, H: torch.Tensor, t: _Tables) -> torch.Tensor:
         """Pose Jacobian (B, P, 93) of the whole mesh with the skin's sparsity: most vertices have one
-        or two rotating influences, so vertices are grouped by influence set (see :func:`_skin_groups`)
-        and each group multiplies only its joints' blocks of H (B, R, 4, 93)."""
-        plan = t.mesh_plan
-        if plan is None:
-            plan = self._tables(t.weights.dtype, t.weights.device)._replace(mesh_plan=_mesh_plan(t.weights))
-            self.__dict__["_table_cache"][(t.weights.dtype, t.weights.device)] = plan
-            plan = plan.mesh_plan
-        entry_vertex, entry_weight, joint_index, groups, inverse = plan
+        or two rotating influences, so the mesh is cut into runs of consecutive vertices
+        (:func:`_skin_segments`) and each run multiplies only its joints' blocks of H (B, R, 4, 93);
+        the runs' products, in vertex order, are the Jacobian (no scatter pass over it)."""
+        if t.mesh_plan is None:
+            segments = self.__dict__.setdefault("_mesh_segments", _skin_segments(self.rotating_weights != 0))
+            t = t._replace(mesh_plan=_mesh_plan(segments, t.weights))
+            self.__dict__["_table_cache"][(t.weights.dtype, t.weights.device)] = t
+        entry_vertex, entry_weight, joint_index, spec = t.mesh_plan
         B = H.shape[0]
         F = rest_v.index_select(1, entry_vertex)
         F = torch.cat([F, torch.ones_like(F[..., :1])], -1) * entry_weight[:, None]  # (B|1, E, 4)
         Hj = H.index_select(1, joint_index)
         out = [F[:, e:e + n * s].reshape(F.shape[0], n, 4 * s) @ Hj[:, j:j + s].reshape(B, 4 * s, -1)
-               for e, n, s, j in groups]
-        return torch.cat(out, 1).index_select(1, inverse)
+               for e, n, s, j in spec]
+        return torch.cat(out, 1)
 
     def _dirs_T(self, t: _Tables, S: int) -> torch.Tensor:
         """Shape directions (3, S, P) of the first S components, coordinate-major (cached)."""
@@ -458,7 +467,7 @@ class BodyModel(nn.Module):
         dO = self.joint_dirs[:S] if dtype == torch.float32 else self._regress(D)  # (S, J, 3)
         B = p.transforms.shape[0]
         Rr = p.transforms[..., :3]
-        Q = p.T.index_select(1, t.parent)[..., :3, :3] - Rr  # (B, R, 3, 3); the root's parent is I
+        Q = p.G.index_select(1, t.parent)[..., :3, :3] - Rr  # (B, R, 3, 3); the root's parent is I
         dt = t.subtree @ (Q @ dO.index_select(1, self.rotating).permute(1, 2, 0)).reshape(B, -1, 3 * S)
         dg = p.kinematics.rotations @ dO.permute(1, 2, 0) + dt.index_select(1, self.rotation_source).view(B, -1, 3, S)
         # vertices, in coordinate-major layout (long rows): jv[i, s, v] = sum_c Rbar[v, i, c] D[c, s, v] + dt
@@ -483,10 +492,13 @@ class _Tables(NamedTuple):
     angle_map: torch.Tensor  # (31, 3R): slot angles = pose @ angle_map
     K: torch.Tensor  # (3R, 3, 3) cross-product matrices of the slot axes
     K2: torch.Tensor  # (3R, 3, 3) K @ K
-    axes: torch.Tensor  # (R, 3, 3) unit axis of slot k of joint r in row k
+    axes: torch.Tensor  # (R, 3, 3) unit axis of slot k of joint r in row k (zero: padding)
     twist: torch.Tensor  # (R, 3, 31) coupling of slot k of joint r
-    jumps: list  # pointer-doubling ancestor tables (R + 1,) each
-    parent: torch.Tensor  # (R,) parent position, R for the root (an identity transform)
+    jumps: list  # pointer-doubling ancestor tables (3R + 1,) each, over the slot nodes
+    last_slot: torch.Tensor  # (R,) node of each rotating joint's last slot
+    joint_node: torch.Tensor  # (J,) node whose transform a joint follows
+    slot_joint: torch.Tensor  # (3R,) joint id of each slot node's pivot
+    parent: torch.Tensor  # (R,) node of the parent's last slot, 3R (identity) for the root
     subtree: torch.Tensor  # (R, R) [a, r] = 1 when r is an ancestor-or-self of a
     strict: torch.Tensor  # (J, R) [j, r] = 1 when rotating r is a strict ancestor of joint j
     weights: torch.Tensor  # (P, R) skin weights per rotating joint
@@ -494,19 +506,18 @@ class _Tables(NamedTuple):
     eye: torch.Tensor  # (4, 4) identity
     skew: torch.Tensor  # (3, 9): (c @ skew).view(3, 3) = [c]x
     trans: torch.Tensor  # (3, 31) d point / d root translation
-    mesh_plan: tuple | None  # whole-mesh Jacobian groups (built on first use)
+    mesh_plan: tuple | None  # whole-mesh Jacobian runs (built on first use)
     dirs: dict  # S -> shape directions (3, S, P) (filled on first use)
 
 
 class _Posing(NamedTuple):
     """One posing: kinematics (all J joints), transforms (B, R, 3, 4) skinning transforms of the
-    rotating joints; from the small-batch path also E (B, R, 3, 3, 3) slot rotations and T
-    (B, R + 1, 4, 4) the homogeneous transforms (last: identity)."""
+    rotating joints; from the small-batch path also G (B, 3R + 1, 4, 4) the global transforms of
+    the slot nodes (last: identity)."""
 
     kinematics: kin.Kinematics
     transforms: torch.Tensor
-    E: torch.Tensor | None
-    T: torch.Tensor | None
+    G: torch.Tensor | None
 
 
 def _skin_features(wT: torch.Tensor, points: torch.Tensor, last: float | None) -> torch.Tensor:
@@ -519,56 +530,63 @@ def _skin_features(wT: torch.Tensor, points: torch.Tensor, last: float | None) -
     return (wT[None, :, None] * pts[:, None]).view(pts.shape[0], -1, wT.shape[1])
 
 
+def _times_features(M: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
+    """M (B, 3, F) @ features (B|1, F, V) -> (B, 3, V); one body's features serve all B as one
+    (3B, F) @ (F, V) product (a broadcast batched product would copy them B times)."""
+    if feats.shape[0] == 1 and M.shape[0] > 1:
+        return (M.reshape(-1, M.shape[-1]) @ feats[0]).view(M.shape[0], 3, -1)
+    return M @ feats
+
+
 def _stack_columns(S: torch.Tensor) -> torch.Tensor:
     """Transforms S (B, R, 3, c) side by side (B, 3, R c), columns ordered (a, k)."""
     return S.permute(0, 2, 1, 3).reshape(S.shape[0], 3, -1)
 
 
-def _skin_groups(mask: torch.Tensor, overhead: float = 500.0) -> list[tuple[list[int], list[int]]]:
-    """Group vertices by their set of rotating influences (mask (P, R) bool) for the sparse mesh
-    Jacobian: (joints, vertices) per group. Exact sets first; then two groups are merged (the
-    union of their joints) while that lowers the estimated cost, ``overhead`` + vertices x joints
-    per group (a product costs about as much as 500 vertex-joint blocks of 4 x 93)."""
-    sets: dict[int, list[int]] = {}
+def _skin_segments(mask: torch.Tensor, overhead: float = 500.0) -> list[tuple[int, int, list[int]]]:
+    """Cut the vertices (mask (P, R) bool: their rotating influences) into runs of consecutive
+    vertices for the sparse mesh Jacobian: (start, end, joints: the union over the run). Runs of
+    equal influence sets first (about a thousand), then neighbours are merged greedily while that
+    lowers the estimated cost, ``overhead`` + vertices x joints per run (one product costs about
+    as much as 500 vertex-joint blocks of 4 x 93): about 20 runs of 2.4 joints per vertex on
+    average, against 17 for the dense product."""
+    segs: list[list[int]] = []  # [start, end, joint bits]
     for v, row in enumerate(mask.tolist()):
-        sets.setdefault(sum(1 << r for r, x in enumerate(row) if x), []).append(v)
-    groups = [[bits, verts] for bits, verts in sets.items()]
-    cost = lambda bits, n: overhead + n * bin(bits).count("1")  # noqa: E731
-    while len(groups) > 1:
-        best = None
-        for i in range(len(groups)):
-            for j in range(i + 1, len(groups)):
-                (bi, vi), (bj, vj) = groups[i], groups[j]
-                gain = cost(bi, len(vi)) + cost(bj, len(vj)) - cost(bi | bj, len(vi) + len(vj))
-                if best is None or gain > best[0]:
-                    best = (gain, i, j)
-        if best[0] <= 0:
+        bits = sum(1 << r for r, x in enumerate(row) if x)
+        if segs and segs[-1][2] == bits:
+            segs[-1][1] = v + 1
+        else:
+            segs.append([v, v + 1, bits])
+    cost = lambda a, b, bits: overhead + (b - a) * bin(bits).count("1")  # noqa: E731
+    gain = lambda x, y: cost(*x) + cost(*y) - cost(x[0], y[1], x[2] | y[2])  # noqa: E731
+    gains = [gain(segs[i], segs[i + 1]) for i in range(len(segs) - 1)]
+    while gains:
+        i = max(range(len(gains)), key=gains.__getitem__)
+        if gains[i] <= 0:
             break
-        _, i, j = best
-        groups[i] = [groups[i][0] | groups[j][0], groups[i][1] + groups[j][1]]
-        del groups[j]
+        right = segs.pop(i + 1)
+        segs[i] = [segs[i][0], right[1], segs[i][2] | right[2]]
+        gains.pop(i)
+        if i < len(gains):
+            gains[i] = gain(segs[i], segs[i + 1])
+        if i > 0:
+            gains[i - 1] = gain(segs[i - 1], segs[i])
     R = mask.shape[1]
-    return [([r for r in range(R) if bits >> r & 1], verts) for bits, verts in groups]
+    return [(a, b, [r for r in range(R) if bits >> r & 1]) for a, b, bits in segs]
 
 
-def _mesh_plan(weights: torch.Tensor) -> tuple:
-    """Index tables of :meth:`BodyModel._mesh_pose_jacobian` for weights (P, R): entry vertices (E,),
-    entry weights (E,), joints of the groups (sum s,), groups (entry offset, vertices n, joints s,
-    joint offset), and the inverse of the groups' vertex order (P,)."""
-    groups = _skin_groups((weights != 0).cpu())
-    ev, ej, joints, spec, order = [], [], [], [], []
-    for js, verts in groups:
-        spec.append((len(ev), len(verts), len(js), len(joints)))
-        for v in verts:
-            ev += [v] * len(js)
-            ej += js
+def _mesh_plan(segments: list[tuple[int, int, list[int]]], weights: torch.Tensor) -> tuple:
+    """Index tables of :meth:`BodyModel._mesh_pose_jacobian` for weights (P, R): entry vertices (E,)
+    and weights (E,) (run by run, vertex by vertex, joint by joint), the runs' joints (sum s,),
+    and per run (entry offset, vertices n, joints s, joint offset)."""
+    ev, ej, joints, spec = [], [], [], []
+    for a, b, js in segments:
+        spec.append((len(ev), b - a, len(js), len(joints)))
+        ev += [v for v in range(a, b) for _ in js]
+        ej += js * (b - a)
         joints += js
-        order += verts
-    dev = weights.device
-    ev_t, ej_t = torch.tensor(ev, device=dev), torch.tensor(ej, device=dev)
-    inverse = torch.empty(len(order), dtype=torch.long)
-    inverse[torch.tensor(order)] = torch.arange(len(order))
-    return ev_t, weights[ev_t, ej_t], torch.tensor(joints, device=dev), spec, inverse.to(dev)
+    ev_t, ej_t = torch.tensor(ev, device=weights.device), torch.tensor(ej, device=weights.device)
+    return ev_t, weights[ev_t, ej_t], torch.tensor(joints, device=weights.device), spec
 
 
 def _broadcast(a: torch.Tensor, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
