@@ -23,13 +23,15 @@ __all__ = ["FeatureIndex", "Neighbours", "INDEX_KINDS", "HNSW_M", "HNSW_EF_CONST
            "set_threads"]
 
 INDEX_KINDS = ("flat", "hnsw")
-#: HNSW graph parameters. Measured on a 50,000-pose database (one thread; 500 queries, features
-#: plus 2 cm, against the exact index; ef_search 64): M 24 / efConstruction 40 builds the 15-D
-#: feature index in 2.2 s and the 32-D descriptor projection index in 2.3-2.8 s, against 3.0-3.6 s
-#: and 4.3-4.6 s for the former 32 / 80, at the same recall or better (features k = 8 / 16 / 32:
-#: 0.998 / 0.998 / 0.996 against 0.997 / 0.996 / 0.993; descriptors k = 64: 0.993 against 0.990)
-#: and the same single-query time (0.04-0.08 ms, load-dominated).
-HNSW_M = 24
+#: HNSW graph parameters. Measured on a 50,000-pose database (one thread, ef_search 64, against
+#: the exact index; 1,000 queries = stored features plus 2 / 5 / 10 cm noise per coordinate):
+#: M 32 / efConstruction 40 builds the 15-D feature index in 2.6-2.7 s and the 32-D descriptor
+#: projection index in 3.0-3.3 s, against 3.0-3.6 s and 4.3-4.6 s for the former 32 / 80, at a
+#: higher recall (k = 8: 0.999 / 0.998 / 0.992 against 0.997 / 0.995 / 0.981; k = 32: 0.997 /
+#: 0.997 / 0.992 against 0.993 / 0.992 / 0.980; descriptors k = 64: 0.994-0.995 against 0.989-0.990)
+#: and the same single-query time (0.03-0.08 ms, load-dominated). 24 / 40 was faster still
+#: (2.2 s and 2.3-2.8 s) at recall between the two.
+HNSW_M = 32
 HNSW_EF_CONSTRUCTION = 40
 
 
