@@ -59,6 +59,7 @@ from .local_opt import (
     Observation,
     Posed,
     SpaceMap,
+    gather_rows,
     nearest_rows,
     point_spacing,
     visible_mask,
@@ -189,8 +190,7 @@ def score_hypotheses(posed: Posed, stream: torch.Tensor, observations: Sequence[
     s = samples[stream]  # (H, Ns, 3)
     ok = valid[stream]
     j = nearest_rows(s, v)  # (H, Ns) nearest vertex
-    rows = torch.arange(v.shape[0], device=v.device)[:, None]
-    d_c = _pair_distance(s, v[rows, j], nrm[rows, j], 0.5 * vertex_spacing).clamp(max=cfg.cap)
+    d_c = _pair_distance(s, gather_rows(v, j), gather_rows(nrm, j), 0.5 * vertex_spacing).clamp(max=cfg.cap)
     c2m = (d_c * ok).sum(1) / ok.sum(1).clamp_min(1)
     m2c = torch.full_like(c2m, cfg.cap)
     free = torch.zeros_like(c2m)

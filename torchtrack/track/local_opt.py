@@ -78,6 +78,7 @@ __all__ = [
     "body_template",
     "cat_states",
     "farthest_point_order",
+    "gather_rows",
     "gauss_newton",
     "gn_iterate",
     "gn_start",
@@ -426,7 +427,7 @@ def make_pairs(posed: Posed, observations: Sequence[Observation], cfg: LocalOptC
         pts[b, :ci.numel()] = o.points[ci].to(pts)
         have[b, :ci.numel()] = True
     vc = nearest_rows(pts, v, cand)  # (B, n_c)
-    dc = torch.linalg.vector_norm(pts - _gather(v, vc), dim=-1)
+    dc = torch.linalg.vector_norm(pts - gather_rows(v, vc), dim=-1)
     dc = torch.where(have & cand.any(1, keepdim=True), dc, torch.full_like(dc, float("inf")))
     ok_m, ok_c = dm <= cfg.max_distance, dc <= cfg.max_distance
     w_m = ok_m.to(dt) * cfg.mesh_weight / ok_m.sum(1, keepdim=True).clamp_min(1)
@@ -448,15 +449,20 @@ def _stream_masks(v: torch.Tensor, normals: torch.Tensor, obs: Observation, cfg:
     return vis, observed, seen if cfg.cloud_to_hidden else vis
 
 
-def _gather(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """x (B, M, ...) gathered at index (B, n) -> (B, n, ...)."""
-    return x[torch.arange(x.shape[0], device=x.device)[:, None], index]
+def gather_rows(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """x (B, M, ...) gathered at index (B, n) -> (B, n, ...) (one ``index_select`` on the flattened
+    batch: cheaper than advanced indexing)."""
+    B, M = x.shape[:2]
+    if B == 1:
+        return x[0].index_select(0, index[0])[None]
+    flat = (index + M * torch.arange(B, device=index.device)[:, None]).reshape(-1)
+    return x.reshape(B * M, *x.shape[2:]).index_select(0, flat).reshape(*index.shape, *x.shape[2:])
 
 
 def _rows(posed: Posed, pairs: PairBatch):
     """Residual rows: r (B, n, 3), and the pair distance |d_tau| (B, n) in its mode."""
-    diff = _gather(posed.vertices, pairs.vertex) - pairs.target.to(posed.vertices)
-    nrm = _gather(posed.normals, pairs.vertex)
+    diff = gather_rows(posed.vertices, pairs.vertex) - pairs.target.to(posed.vertices)
+    nrm = gather_rows(posed.normals, pairs.vertex)
     plane = (diff * nrm).sum(-1)
     zero = torch.zeros_like(plane)
     r = torch.where(pairs.point[..., None], diff, torch.stack([plane, zero, zero], -1))
@@ -475,11 +481,11 @@ def normal_equations_batched(posed: Posed, pairs: PairBatch, cfg: LocalOptConfig
     energy (B,) (as :func:`pair_energy`), for the rows r = A (v - t) of every pair (A = I for
     point pairs: three rows J; A = n n^T for plane pairs: the single row n^T J) with weights
     w_pair * IRLS(|d_tau|). Normals and weights are held fixed."""
-    diff = _gather(posed.vertices, pairs.vertex) - pairs.target.to(posed.vertices)
-    nrm = _gather(posed.normals, pairs.vertex)
+    diff = gather_rows(posed.vertices, pairs.vertex) - pairs.target.to(posed.vertices)
+    nrm = gather_rows(posed.normals, pairs.vertex)
     plane = (diff * nrm).sum(-1)
     dist = torch.where(pairs.point, torch.linalg.vector_norm(diff, dim=-1), plane.abs())
-    J = _gather(posed.jacobian, pairs.vertex)  # (B, n, 3, 31)
+    J = gather_rows(posed.jacobian, pairs.vertex)  # (B, n, 3, 31)
     nJ = torch.einsum("bnc,bncd->bnd", nrm, J)  # plane rows
     w = pairs.weight * robust_weights(dist, cfg.robust, cfg.delta)
     w_pt = (w * pairs.point).repeat_interleave(3, dim=1)  # (B, 3n)
