@@ -194,7 +194,7 @@ class Observation:
     def background_distance(self, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
         """Pixels (...) float32 from pixels (rows, cols) (...) long to the nearest person pixel
         (:meth:`background_map` there)."""
-        return self.background_map()[rows, cols]
+        return self.background_map().to(rows.device)[rows, cols]
 
     def background_map(self) -> torch.Tensor:
         """The distance map (H, W) (``background_px``, computed on first use)."""
