@@ -138,3 +138,21 @@ def test_fast_paths_support_autograd(body_model64):
     assert rel(jac, auto) < 1e-10
     assert torch.autograd.gradcheck(lambda q: m.pose_vertices(rest[:, ids[:5]], q, ids[:5], rest_joints=rj).vertices,
                                     (pose.clone().requires_grad_(),))
+
+
+def test_subset_grouping_cache_follows_ids_changed_in_place(body_model64):
+    """The grouped subset Jacobian (B >= 4) caches its grouping per ids tensor: a slice of the same
+    ids and ids overwritten in place get their own, correct grouping."""
+    m = body_model64
+    gen = torch.Generator().manual_seed(33)
+    pose = random_pose(6, gen)
+    rest = m.rest_vertices(torch.randn(1, 13, generator=gen, dtype=torch.float64))
+    rj = m.rest_joints(rest)
+    ids = torch.randperm(m.num_vertices, generator=gen)[:200]
+    for step in range(3):
+        sub = ids if step != 1 else ids[:150]
+        out = m.pose_vertices(rest[:, sub], pose, sub, jacobian=True, rest_joints=rj)
+        J = ref.pose_vertices(m, rest[:, sub], pose, sub, rj)[4]
+        assert rel(out.jacobian, J) < 1e-12
+        if step == 1:
+            ids.copy_(torch.randperm(m.num_vertices, generator=gen)[:200])  # same storage, new values

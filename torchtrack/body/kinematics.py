@@ -272,8 +272,8 @@ def local_skin_transforms(L: torch.Tensor, o_rot: torch.Tensor, translation: tor
     The global skinning transform of r is the product of these along its path to the root.
     """
     B, R = L.shape[:2]
-    t = o_rot - (L @ o_rot[..., None])[..., 0]
-    t = torch.cat([t[:, :1] + translation[:, None], t[:, 1:]], 1)
+    t = o_rot - (L * o_rot[..., None, :]).sum(-1)
+    t[:, 0] += translation
     top = torch.cat([L, t[..., None]], -1)  # (B, R, 3, 4)
     T = torch.cat([top, eye[3:].expand(B, R, 1, 4)], 2)
     return torch.cat([T, eye.expand(B, 1, 4, 4)], 1)
@@ -284,9 +284,11 @@ def compose_to_root(T: torch.Tensor, jumps: list[torch.Tensor]) -> torch.Tensor:
     jumps[i] (N + 1,) the 2^i-th ancestor of each node (N past the root), log2(depth) rounds. After the rounds,
     T_r = T_root @ ... @ T_parent @ T_r for every r (products associate differently from a
     sequential pass, so results agree to rounding)."""
-    for a in jumps:
-        T = T.index_select(1, a) @ T
-    return T
+    B, N = T.shape[:2]
+    T = T.reshape(B, N, 16)
+    for a in jumps:  # bmm on flat (B N, 4, 4) views: fewer ops than a broadcasting matmul
+        T = torch.bmm(T.index_select(1, a).view(-1, 4, 4), T.view(-1, 4, 4)).view(B, N, 16)
+    return T.view(B, N, 4, 4)
 
 
 def doubling_jumps(parent: list[int]) -> list[torch.Tensor]:

@@ -222,6 +222,8 @@ class BodyModel(nn.Module):
         last = [3 * r + 2 for r in range(R)] + [3 * R]  # a joint's transform: its last slot; 3R = identity
         eps = torch.zeros(3, 3, 3, dtype=torch.float64)  # eps[k] = [e_k]x, so c @ eps = [c]x
         eps[0, 2, 1], eps[0, 1, 2], eps[1, 0, 2], eps[1, 2, 0], eps[2, 1, 0], eps[2, 0, 1] = 1, -1, 1, -1, 1, -1
+        pick = torch.zeros(12, 3, dtype=torch.float64)  # rows (k = 3, i) take minus the second half
+        pick[9:, :] = -torch.eye(3, dtype=torch.float64)
         trans = torch.zeros(3, sk.NUM_DOF, dtype=torch.float64)
         trans[[0, 1, 2], [0, 1, 2]] = 1.0  # d x / d root translation = I
         f = lambda a: a.to(device=device, dtype=dtype).contiguous()  # noqa: E731
@@ -235,7 +237,8 @@ class BodyModel(nn.Module):
             parent=torch.tensor([last[p] for p in parent], device=device),
             subtree=f(self.rotating_subtree), strict=f(self.strict_ancestor_rot), weights=w, weights_T=w.T.contiguous(),
             eye=torch.eye(4, dtype=dtype, device=device),
-            skew=f(eps.reshape(3, 9)), trans=f(trans), mesh_plan=None, dirs={})
+            skew=f(-eps.reshape(3, 9)), trans=f(trans), pick=f(pick),
+            trans6=f(torch.cat([torch.zeros_like(trans), -trans])), mesh_plan=None, dirs={}, subsets={})
 
     def _pose(self, rest_joints: torch.Tensor, pose: torch.Tensor, fast: bool = False, small: bool = True) -> _Posing:
         """Kinematics and skinning transforms of rest joints (B, J, 3) posed by pose (B, 31): the
@@ -252,7 +255,7 @@ class BodyModel(nn.Module):
         G = kin.compose_to_root(local, t.jumps)  # (B, 3R + 1, 4, 4) global transforms of the slot nodes
         Sj = G.index_select(1, t.joint_node)[:, :, :3]  # (B, J, 3, 4): fixed joints follow their source
         rot = Sj[..., :3].contiguous()
-        pos = (rot @ rest_joints[..., None])[..., 0] + Sj[..., 3]  # g_j = S_src(j) o_j
+        pos = (rot * rest_joints[..., None, :]).sum(-1) + Sj[..., 3]  # g_j = S_src(j) o_j
         return _Posing(kin.Kinematics(rot, pos), G.index_select(1, t.last_slot)[:, :, :3].contiguous(), G)
 
     def pose_joints(self, rest_joints: torch.Tensor, pose: torch.Tensor) -> kin.Kinematics:
@@ -319,8 +322,14 @@ class BodyModel(nn.Module):
                 n = (n / n.square().sum(1, keepdim=True).clamp_min(1e-24).sqrt()).transpose(1, 2).contiguous()
         jac = None
         if jacobian:
-            H = self._pose_blocks(p, t)[0]
-            jac = (feats.transpose(1, 2) @ H.reshape(B, -1, 3 * sk.NUM_DOF)).view(B, V, 3, sk.NUM_DOF)
+            H = self._pose_blocks(p, t)[0].reshape(B, -1, 4, 3 * sk.NUM_DOF)
+            if vertex_ids is None:
+                jac = self._mesh_pose_jacobian(rest_vertices, H, t)
+            elif B < _GROUPED_MIN_BATCH or pose.device.type != "cpu":  # one product with the skinning features
+                jac = _features_times(feats, H.reshape(B, -1, 3 * sk.NUM_DOF))
+            else:
+                jac = self._subset_pose_jacobian(rest_vertices, H, t, vertex_ids)
+            jac = jac.view(B, V, 3, sk.NUM_DOF)
         return PosedVertices(v, n, p.kinematics, p.transforms, jac)
 
     def _skin(self, rest_vertices: torch.Tensor, joints0: torch.Tensor, p: _Posing, normals: bool) -> BodyOutput:
@@ -406,30 +415,69 @@ class BodyModel(nn.Module):
         # slot k of joint r turns about its world axis G_(r,k) a_k (= G_(r,k-1) a_k: E_k a_k = a_k)
         axes = (p.G[:, :-1, :3, :3] * t.axes.view(-1, 1, 3)).sum(-1)  # (B, 3R, 3)
         omega = axes.view(B, R, 3, 3).transpose(-1, -2) @ t.twist  # (B, R, 3, 31)
-        g_x_omega = (g @ t.skew).view(B, R, 3, 3) @ omega
-        osub = (t.subtree @ omega.reshape(B, R, -1)).view(B, R, 1, 3, -1)
-        H = -(p.transforms.transpose(-1, -2) @ t.skew).view(B, R, 4, 3, 3) @ osub  # (B, R, 4, 3, 31)
-        H[:, :, 3] += (t.subtree @ g_x_omega.reshape(B, R, -1)).view(B, R, 3, -1) + t.trans
-        return H, omega, g_x_omega
+        omega_x_g = (g @ t.skew).view(B, R, 3, 3) @ omega  # -[g]x Omega = Omega x g
+        # subtree sums of [Omega; Omega x g] (B, R, 6, 31), - d/d translation in the second half
+        sub = (t.subtree @ torch.cat([omega, omega_x_g], 2).view(B, R, -1)).view(B, R, 6, -1) + t.trans6
+        # rows (k, i): -[S_a[:, k]]x Osub, and for k = 3 also - (sum of Omega x g) + I (``pick`` = -I)
+        K = torch.cat([(p.transforms.transpose(-1, -2) @ t.skew).view(B, R, 12, 3), t.pick.expand(B, R, 12, 3)], 3)
+        H = (K @ sub).view(B, R, 4, 3, -1)  # (B, R, 4, 3, 31)
+        return H, omega, omega_x_g
 
     def _pose_terms(self, rest_v: torch.Tensor, p: _Posing, t: _Tables, idx: torch.Tensor | None):
         """d/d pose of vertices ``idx`` (B, V, 3, 31) (rest_v (B|1, P, 3) the whole rest mesh) and of
         all joints (B, J, 3, 31), from the blocks of :meth:`_pose_blocks`."""
-        pose_shape = p.kinematics.positions.shape[:2]
-        B, J = pose_shape
-        H, omega, g_x_omega = self._pose_blocks(p, t)
+        B, R, J = *p.transforms.shape[:2], p.kinematics.positions.shape[1]
+        H, omega, omega_x_g = self._pose_blocks(p, t)
         H = H.reshape(B, -1, 4, 3 * sk.NUM_DOF)
         if idx is None:
             jv = self._mesh_pose_jacobian(rest_v, H, t)
-        else:
+        elif B < _GROUPED_MIN_BATCH or rest_v.device.type != "cpu":
             feats = _skin_features(t.weights.index_select(0, idx).T.contiguous(), rest_v.index_select(1, idx), 1.0)
-            jv = feats.transpose(1, 2) @ H.reshape(B, -1, 3 * sk.NUM_DOF)
+            jv = _features_times(feats, H.reshape(B, -1, 3 * sk.NUM_DOF))
+        else:
+            jv = self._subset_pose_jacobian(rest_v.index_select(1, idx), H, t, idx)
         # joint j: sum over rotating strict ancestors r of Omega_r x (g_j - g_r), + I for the translation
         g = p.kinematics.positions
-        os_ = (t.strict @ omega.reshape(B, -1, 3 * sk.NUM_DOF)).view(B, J, 3, -1)
-        jj = (t.strict @ g_x_omega.reshape(B, -1, 3 * sk.NUM_DOF)).view(B, J, 3, -1) + t.trans
-        jj = jj - (g @ t.skew).view(*pose_shape, 3, 3) @ os_
+        both = (t.strict @ torch.cat([omega, omega_x_g], 2).view(B, R, -1)).view(B, J, 6, -1)
+        jj = (g @ t.skew).view(B, J, 3, 3) @ both[:, :, :3] - both[:, :, 3:] + t.trans
         return jv.view(B, -1, 3, sk.NUM_DOF), jj
+
+    def _subset_pose_jacobian(self, rest_v: torch.Tensor, H: torch.Tensor, t: _Tables,
+                              ids: torch.Tensor) -> torch.Tensor:
+        """Pose Jacobian (B, V, 93) of the vertices ``ids`` (V,) at rest positions rest_v (B|1, V, 3)
+        from the blocks H (B, R, 4, 93), with the skin's sparsity: the vertices are grouped by
+        their rotating influences (:func:`_skin_groups`) and each group multiplies only its joints'
+        blocks (about 1.6 influences per vertex against 17 joints). The grouping is cached per
+        ids (a slice of the same ids tensor hits the cache). CPU only: on a GPU the dense product
+        is cheap and the cache check would synchronise."""
+        B = H.shape[0]
+        entry_vertex, entry_weight, joint_index, spec, inverse = self._subset_plan(t, ids, B)
+        F = rest_v.index_select(1, entry_vertex)
+        F = torch.cat([F, torch.ones_like(F[..., :1])], -1) * entry_weight[:, None]  # (B|1, E, 4)
+        Hj = H.index_select(1, joint_index)  # (B, sum s, 4, 93)
+        if F.shape[0] == 1:  # one body: (n, 4s) @ (4s, B 93) per group, then back to (B, V, 93)
+            Hj = Hj.permute(1, 2, 0, 3).reshape(-1, B * H.shape[-1])
+            out = torch.cat([F[0, e:e + n * s].view(n, 4 * s) @ Hj[4 * j:4 * (j + s)] for e, n, s, j in spec])
+            out = out.index_select(0, inverse)
+            return out[None] if B == 1 else out.view(out.shape[0], B, -1).transpose(0, 1).contiguous()
+        out = [F[:, e:e + n * s].reshape(B, n, 4 * s) @ Hj[:, j:j + s].reshape(B, 4 * s, -1) for e, n, s, j in spec]
+        return torch.cat(out, 1).index_select(1, inverse)
+
+    def _subset_plan(self, t: _Tables, ids: torch.Tensor, B: int) -> tuple:
+        """The grouping of :meth:`_subset_pose_jacobian` for ids (V,) (CPU), cached by the ids'
+        storage and checked against a copy of their values (so an ids tensor changed in place
+        gets a new plan)."""
+        B = min(B, 16)
+        overhead = 800.0 / B  # per product, in vertex-joint blocks (whose cost grows with B)
+        key = (ids.data_ptr(), ids.numel(), ids.stride(0), B)
+        hit = t.subsets.get(key)
+        if hit is None or not torch.equal(hit[0], ids):
+            w = t.weights.index_select(0, ids)
+            hit = (ids.clone(), _group_plan(_skin_groups(w != 0, overhead), w))
+            if len(t.subsets) >= 8:
+                t.subsets.pop(next(iter(t.subsets)))
+            t.subsets[key] = hit
+        return hit[1]
 
     def _mesh_pose_jacobian(self, rest_v: torch.Tensor, H: torch.Tensor, t: _Tables) -> torch.Tensor:
         """Pose Jacobian (B, P, 93) of the whole mesh with the skin's sparsity: most vertices have one
@@ -483,6 +531,7 @@ class BodyModel(nn.Module):
 
 _SMALL_BATCH = 64  # up to this many poses, the few-op forward kinematics of _pose_small
 _FEATURE_MAX = 1 << 14  # up to this many posed vertices B V without Jacobian, skin by features
+_GROUPED_MIN_BATCH = 4  # from this many poses, a vertex subset's Jacobian uses the influence groups
 
 
 class _Tables(NamedTuple):
@@ -504,10 +553,13 @@ class _Tables(NamedTuple):
     weights: torch.Tensor  # (P, R) skin weights per rotating joint
     weights_T: torch.Tensor  # (R, P) the same, transposed
     eye: torch.Tensor  # (4, 4) identity
-    skew: torch.Tensor  # (3, 9): (c @ skew).view(3, 3) = [c]x
+    skew: torch.Tensor  # (3, 9): (c @ skew).view(3, 3) = -[c]x = [c]x^T
     trans: torch.Tensor  # (3, 31) d point / d root translation
+    trans6: torch.Tensor  # (6, 31) zeros above -trans
+    pick: torch.Tensor  # (12, 3) rows 9-11: -identity
     mesh_plan: tuple | None  # whole-mesh Jacobian runs (built on first use)
     dirs: dict  # S -> shape directions (3, S, P) (filled on first use)
+    subsets: dict  # vertex subset key -> (ids, grouping plan) for the subset Jacobian (a few, filled on use)
 
 
 class _Posing(NamedTuple):
@@ -533,14 +585,61 @@ def _skin_features(wT: torch.Tensor, points: torch.Tensor, last: float | None) -
 def _times_features(M: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
     """M (B, 3, F) @ features (B|1, F, V) -> (B, 3, V); one body's features serve all B as one
     (3B, F) @ (F, V) product (a broadcast batched product would copy them B times)."""
-    if feats.shape[0] == 1 and M.shape[0] > 1:
+    if feats.shape[0] == 1:
         return (M.reshape(-1, M.shape[-1]) @ feats[0]).view(M.shape[0], 3, -1)
-    return M @ feats
+    return torch.bmm(M, feats)
+
+
+def _features_times(feats: torch.Tensor, H: torch.Tensor) -> torch.Tensor:
+    """features (B|1, F, V) transposed @ H (B, F, C) -> (B, V, C) (plain 2D products for B = 1)."""
+    if feats.shape[0] == H.shape[0] == 1:
+        return (feats[0].T @ H[0])[None]
+    return feats.transpose(1, 2) @ H
 
 
 def _stack_columns(S: torch.Tensor) -> torch.Tensor:
     """Transforms S (B, R, 3, c) side by side (B, 3, R c), columns ordered (a, k)."""
     return S.permute(0, 2, 1, 3).reshape(S.shape[0], 3, -1)
+
+
+def _skin_groups(mask: torch.Tensor, overhead: float) -> list[tuple[list[int], list[int]]]:
+    """Group vertices (mask (V, R) bool: their rotating influences) for the sparse subset Jacobian:
+    (joints, vertex rows) per group. Equal influence sets first; then the two groups whose merge
+    (the union of their joints) lowers the estimated cost most, ``overhead`` + vertices x joints
+    per group, are merged while that helps."""
+    sets: dict[int, list[int]] = {}
+    for v, row in enumerate(mask.tolist()):
+        sets.setdefault(sum(1 << r for r, x in enumerate(row) if x), []).append(v)
+    groups = [[bits, verts] for bits, verts in sets.items()]
+    cost = lambda bits, n: overhead + n * bin(bits).count("1")  # noqa: E731
+    while len(groups) > 1:
+        gain, i, j = max((cost(a[0], len(a[1])) + cost(b[0], len(b[1])) - cost(a[0] | b[0], len(a[1]) + len(b[1])), i, j)
+                         for i, a in enumerate(groups) for j, b in enumerate(groups) if i < j)
+        if gain <= 0:
+            break
+        groups[i] = [groups[i][0] | groups[j][0], groups[i][1] + groups[j][1]]
+        del groups[j]
+    R = mask.shape[1]
+    return [([r for r in range(R) if bits >> r & 1], verts) for bits, verts in groups]
+
+
+def _group_plan(groups: list[tuple[list[int], list[int]]], w: torch.Tensor) -> tuple:
+    """Index tables of :meth:`BodyModel._subset_pose_jacobian` for weights w (V, R): entry rows (E,)
+    and weights (E,) (group by group, vertex by vertex, joint by joint), the groups' joints (sum s,),
+    per group (entry offset, vertices n, joints s, joint offset), and the inverse (V,) of the
+    groups' vertex order."""
+    ev, ej, joints, spec, order = [], [], [], [], []
+    for js, verts in groups:
+        spec.append((len(ev), len(verts), len(js), len(joints)))
+        ev += [v for v in verts for _ in js]
+        ej += js * len(verts)
+        joints += js
+        order += verts
+    dev = w.device
+    ev_t, ej_t = torch.tensor(ev, device=dev), torch.tensor(ej, device=dev)
+    inverse = torch.empty(len(order), dtype=torch.long)
+    inverse[torch.tensor(order, dtype=torch.long)] = torch.arange(len(order))
+    return ev_t, w[ev_t, ej_t], torch.tensor(joints, device=dev), spec, inverse.to(dev)
 
 
 def _skin_segments(mask: torch.Tensor, overhead: float = 500.0) -> list[tuple[int, int, list[int]]]:
