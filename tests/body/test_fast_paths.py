@@ -3,15 +3,15 @@
 and B = 5, a vertex subset and the whole mesh; float32 to its rounding."""
 
 import copy
+import itertools
 
 import pytest
+import reference_body as ref
 import torch
+from test_model import random_pose
 
 from torchtrack.body import kinematics as kin
 from torchtrack.body import model as body_model_module
-
-import reference_body as ref
-from test_model import random_pose
 
 
 def rel(a, b):
@@ -89,6 +89,7 @@ def test_small_and_large_batch_kinematics_agree(body_model64):
     k_ref = ref.kinematics(m, m.shape_rest_joints(shape[:5]), pose[:5])[0]
     assert rel(small.positions, k_ref.positions) < 1e-13
     k, T = m.pose_transforms(m.shape_rest_joints(shape[:5]), pose[:5])
+    assert rel(k.positions, k_ref.positions) < 1e-13
     assert rel(T, ref.transforms(m, k_ref, m.shape_rest_joints(shape[:5]))) < 1e-13
     # many vertices of many poses: the transform-blending path of pose_vertices
     rest = m.rest_vertices(shape[:1])
@@ -102,9 +103,9 @@ def test_mesh_runs_cover_every_influence(body_model):
     """The sparse whole-mesh Jacobian's runs tile the vertices in order and hold every rotating
     influence of their vertices."""
     w = body_model.rotating_weights
-    segments = body_model_module._skin_segments(w != 0)
+    segments = kin.skin_segments(w != 0)
     assert segments[0][0] == 0 and segments[-1][1] == w.shape[0]
-    assert all(a[1] == b[0] for a, b in zip(segments, segments[1:]))
+    assert all(a[1] == b[0] for a, b in itertools.pairwise(segments))
     for start, end, joints in segments:
         outside = torch.ones(w.shape[1], dtype=torch.bool)
         outside[joints] = False

@@ -300,3 +300,122 @@ def doubling_jumps(parent: list[int]) -> list[torch.Tensor]:
         jumps.append(torch.tensor(a))
         a = [a[x] for x in a]
     return jumps
+
+
+# ----------------------------------------------------------------------------------------------
+# Skinning by per-vertex features, and the groupings of the sparse pose Jacobians.
+
+def skin_features(wT: torch.Tensor, points: torch.Tensor, last: float | None) -> torch.Tensor:
+    """Per-vertex features (B, 4R, V) [w_a x; w_a] (``last`` = 1) or (B, 3R, V) [w_a x] (None) of
+    weights wT (R, V) (contiguous) and points (B, V, 3), rows ordered (a, k): stacked transforms
+    (:func:`stack_columns`) @ features = blended transforms applied to the points. Vertex-minor,
+    so that the broadcast product runs over long rows (a vertex-major (V, R, 4) one is 4x slower)."""
+    pts = points.transpose(1, 2)
+    pts = pts.contiguous() if last is None else torch.nn.functional.pad(pts, (0, 0, 0, 1), value=last)
+    return (wT[None, :, None] * pts[:, None]).view(pts.shape[0], -1, wT.shape[1])
+
+
+def times_features(M: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
+    """M (B, 3, F) @ features (B|1, F, V) -> (B, 3, V); one body's features serve all B as one
+    (3B, F) @ (F, V) product (a broadcast batched product would copy them B times)."""
+    if feats.shape[0] == 1:
+        return (M.reshape(-1, M.shape[-1]) @ feats[0]).view(M.shape[0], 3, -1)
+    return torch.bmm(M, feats)
+
+
+def features_times(feats: torch.Tensor, H: torch.Tensor) -> torch.Tensor:
+    """features (B|1, F, V) transposed @ H (B, F, C) -> (B, V, C) (plain 2D products for B = 1)."""
+    if feats.shape[0] == H.shape[0] == 1:
+        return (feats[0].T @ H[0])[None]
+    return feats.transpose(1, 2) @ H
+
+
+def stack_columns(S: torch.Tensor) -> torch.Tensor:
+    """Transforms S (B, R, 3, c) side by side (B, 3, R c), columns ordered (a, k)."""
+    return S.permute(0, 2, 1, 3).reshape(S.shape[0], 3, -1)
+
+
+def skin_groups(mask: torch.Tensor, overhead: float) -> list[tuple[list[int], list[int]]]:
+    """Group vertices (mask (V, R) bool: their rotating influences) for the sparse subset Jacobian:
+    (joints, vertex rows) per group. Equal influence sets first; then the two groups whose merge
+    (the union of their joints) lowers the estimated cost most, ``overhead`` + vertices x joints
+    per group, are merged while that helps."""
+    sets: dict[int, list[int]] = {}
+    for v, row in enumerate(mask.tolist()):
+        sets.setdefault(sum(1 << r for r, x in enumerate(row) if x), []).append(v)
+    groups = [[bits, verts] for bits, verts in sets.items()]
+    cost = lambda bits, n: overhead + n * bits.bit_count()  # noqa: E731
+    while len(groups) > 1:
+        gain, i, j = max((cost(a[0], len(a[1])) + cost(b[0], len(b[1])) - cost(a[0] | b[0], len(a[1]) + len(b[1])), i, j)
+                         for i, a in enumerate(groups) for j, b in enumerate(groups) if i < j)
+        if gain <= 0:
+            break
+        groups[i] = [groups[i][0] | groups[j][0], groups[i][1] + groups[j][1]]
+        del groups[j]
+    R = mask.shape[1]
+    return [([r for r in range(R) if bits >> r & 1], verts) for bits, verts in groups]
+
+
+def group_plan(groups: list[tuple[list[int], list[int]]], w: torch.Tensor) -> tuple:
+    """Index tables of the grouped subset Jacobian of :class:`BodyModel` for weights w (V, R): entry rows (E,)
+    and weights (E,) (group by group, vertex by vertex, joint by joint), the groups' joints (sum s,),
+    per group (entry offset, vertices n, joints s, joint offset), and the inverse (V,) of the
+    groups' vertex order."""
+    ev, ej, joints, spec, order = [], [], [], [], []
+    for js, verts in groups:
+        spec.append((len(ev), len(verts), len(js), len(joints)))
+        ev += [v for v in verts for _ in js]
+        ej += js * len(verts)
+        joints += js
+        order += verts
+    dev = w.device
+    ev_t, ej_t = torch.tensor(ev, device=dev), torch.tensor(ej, device=dev)
+    inverse = torch.empty(len(order), dtype=torch.long)
+    inverse[torch.tensor(order, dtype=torch.long)] = torch.arange(len(order))
+    return ev_t, w[ev_t, ej_t], torch.tensor(joints, device=dev), spec, inverse.to(dev)
+
+
+def skin_segments(mask: torch.Tensor, overhead: float = 500.0) -> list[tuple[int, int, list[int]]]:
+    """Cut the vertices (mask (P, R) bool: their rotating influences) into runs of consecutive
+    vertices for the sparse mesh Jacobian: (start, end, joints: the union over the run). Runs of
+    equal influence sets first (about a thousand), then neighbours are merged greedily while that
+    lowers the estimated cost, ``overhead`` + vertices x joints per run (one product costs about
+    as much as 500 vertex-joint blocks of 4 x 93): about 20 runs of 2.4 joints per vertex on
+    average, against 17 for the dense product."""
+    segs: list[list[int]] = []  # [start, end, joint bits]
+    for v, row in enumerate(mask.tolist()):
+        bits = sum(1 << r for r, x in enumerate(row) if x)
+        if segs and segs[-1][2] == bits:
+            segs[-1][1] = v + 1
+        else:
+            segs.append([v, v + 1, bits])
+    cost = lambda a, b, bits: overhead + (b - a) * bits.bit_count()  # noqa: E731
+    gain = lambda x, y: cost(*x) + cost(*y) - cost(x[0], y[1], x[2] | y[2])  # noqa: E731
+    gains = [gain(segs[i], segs[i + 1]) for i in range(len(segs) - 1)]
+    while gains:
+        i = max(range(len(gains)), key=gains.__getitem__)
+        if gains[i] <= 0:
+            break
+        right = segs.pop(i + 1)
+        segs[i] = [segs[i][0], right[1], segs[i][2] | right[2]]
+        gains.pop(i)
+        if i < len(gains):
+            gains[i] = gain(segs[i], segs[i + 1])
+        if i > 0:
+            gains[i - 1] = gain(segs[i - 1], segs[i])
+    R = mask.shape[1]
+    return [(a, b, [r for r in range(R) if bits >> r & 1]) for a, b, bits in segs]
+
+
+def mesh_plan(segments: list[tuple[int, int, list[int]]], weights: torch.Tensor) -> tuple:
+    """Index tables of the whole-mesh Jacobian of :class:`BodyModel` for weights (P, R): entry vertices (E,)
+    and weights (E,) (run by run, vertex by vertex, joint by joint), the runs' joints (sum s,),
+    and per run (entry offset, vertices n, joints s, joint offset)."""
+    ev, ej, joints, spec = [], [], [], []
+    for a, b, js in segments:
+        spec.append((len(ev), b - a, len(js), len(joints)))
+        ev += [v for v in range(a, b) for _ in js]
+        ej += js * (b - a)
+        joints += js
+    ev_t, ej_t = torch.tensor(ev, device=weights.device), torch.tensor(ej, device=weights.device)
+    return ev_t, weights[ev_t, ej_t], torch.tensor(joints, device=weights.device), spec

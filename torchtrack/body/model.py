@@ -210,7 +210,7 @@ class BodyModel(nn.Module):
         axes = torch.where(valid, self.unit_slot_axes(torch.float64)[slots.clamp_min(0)], 0.0)  # (R, 3, 3)
         twist = torch.where(valid, self.coupling[slots.clamp_min(0)].double(), 0.0)  # (R, 3, 31)
         K = kin.skew(axes.reshape(-1, 3))
-        R, J = slots.shape[0], sk.NUM_JOINTS
+        R = slots.shape[0]
         parent = [-1] * R
         for members, par in self.skeleton_index.levels[1:]:
             for m_, p_ in zip(members.tolist(), par.tolist()):
@@ -313,11 +313,11 @@ class BodyModel(nn.Module):
             n = None if rest_normals is None else kin.matvec3(A[..., :3], rest_normals.expand(B, -1, -1))
             n = None if n is None else n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         else:  # v = sum_a w_a S_a [x; 1]: stacked transforms (B, 3, 4R) @ per-vertex features (B|1, 4R, V)
-            feats = _skin_features(wT, rest_vertices, 1.0)
-            v = _times_features(_stack_columns(p.transforms), feats).transpose(1, 2).contiguous()
+            feats = kin.skin_features(wT, rest_vertices, 1.0)
+            v = kin.times_features(kin.stack_columns(p.transforms), feats).transpose(1, 2).contiguous()
             n = None
             if rest_normals is not None:
-                n = _times_features(_stack_columns(p.transforms[..., :3]), _skin_features(wT, rest_normals, None))
+                n = kin.times_features(kin.stack_columns(p.transforms[..., :3]), kin.skin_features(wT, rest_normals, None))
                 # |n| over the coordinate dim; torch's norm over a non-last dim is ~10x slower
                 n = (n / n.square().sum(1, keepdim=True).clamp_min(1e-24).sqrt()).transpose(1, 2).contiguous()
         jac = None
@@ -326,7 +326,7 @@ class BodyModel(nn.Module):
             if vertex_ids is None:
                 jac = self._mesh_pose_jacobian(rest_vertices, H, t)
             elif B < _GROUPED_MIN_BATCH or pose.device.type != "cpu":  # one product with the skinning features
-                jac = _features_times(feats, H.reshape(B, -1, 3 * sk.NUM_DOF))
+                jac = kin.features_times(feats, H.reshape(B, -1, 3 * sk.NUM_DOF))
             else:
                 jac = self._subset_pose_jacobian(rest_vertices, H, t, vertex_ids)
             jac = jac.view(B, V, 3, sk.NUM_DOF)
@@ -400,17 +400,17 @@ class BodyModel(nn.Module):
         return (a / a.norm(dim=-1, keepdim=True)).to(dtype)
 
     def _pose_blocks(self, p: _Posing, t: _Tables) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Pose-derivative blocks of the rotating joints: H (B, R, 4, 3, 31), Omega and g x Omega (B, R, 3, 31).
+        """Pose-derivative blocks of the rotating joints: H (B, R, 4, 3, 31), Omega and Omega x g (B, R, 3, 31).
 
         Omega[r, :, d] = sum over the slots s of r of C_sd w_s (w_s the slot's world axis): DoF d
         turns everything below r about its pivot g_r with angular velocity Omega[r, :, d]. A point
         skinned to rotating joint a sits at y_a = S_a [x; 1] and moves by
         sum_{r <= a} Omega_r x (y_a - g_r) = -[y_a]x Osub_a + sum_{r <= a} g_r x Omega_r, Osub_a the
         subtree sum; so the vertex Jacobian is sum_a w_a sum_k [x; 1]_k H[a, k] with
-        H[a, k] = -[S_a[:, k]]x Osub_a (+ the g x Omega sum and d/d translation = I for k = 3).
+        H[a, k] = -[S_a[:, k]]x Osub_a (+ the g x Omega sum and d/d translation = I for k = 3),
+        all of H in one product of stacked (12, 6) matrices with the subtree sums [Osub; ...].
         """
         B, R = p.transforms.shape[:2]
-        Rr = p.transforms[..., :3]  # (B, R, 3, 3) global rotations
         g = p.kinematics.positions.index_select(1, self.rotating)  # (B, R, 3) pivots
         # slot k of joint r turns about its world axis G_(r,k) a_k (= G_(r,k-1) a_k: E_k a_k = a_k)
         axes = (p.G[:, :-1, :3, :3] * t.axes.view(-1, 1, 3)).sum(-1)  # (B, 3R, 3)
@@ -432,8 +432,8 @@ class BodyModel(nn.Module):
         if idx is None:
             jv = self._mesh_pose_jacobian(rest_v, H, t)
         elif B < _GROUPED_MIN_BATCH or rest_v.device.type != "cpu":
-            feats = _skin_features(t.weights.index_select(0, idx).T.contiguous(), rest_v.index_select(1, idx), 1.0)
-            jv = _features_times(feats, H.reshape(B, -1, 3 * sk.NUM_DOF))
+            feats = kin.skin_features(t.weights.index_select(0, idx).T.contiguous(), rest_v.index_select(1, idx), 1.0)
+            jv = kin.features_times(feats, H.reshape(B, -1, 3 * sk.NUM_DOF))
         else:
             jv = self._subset_pose_jacobian(rest_v.index_select(1, idx), H, t, idx)
         # joint j: sum over rotating strict ancestors r of Omega_r x (g_j - g_r), + I for the translation
@@ -473,7 +473,7 @@ class BodyModel(nn.Module):
         hit = t.subsets.get(key)
         if hit is None or not torch.equal(hit[0], ids):
             w = t.weights.index_select(0, ids)
-            hit = (ids.clone(), _group_plan(_skin_groups(w != 0, overhead), w))
+            hit = (ids.clone(), kin.group_plan(kin.skin_groups(w != 0, overhead), w))
             if len(t.subsets) >= 8:
                 t.subsets.pop(next(iter(t.subsets)))
             t.subsets[key] = hit
@@ -485,8 +485,8 @@ class BodyModel(nn.Module):
         (:func:`_skin_segments`) and each run multiplies only its joints' blocks of H (B, R, 4, 93);
         the runs' products, in vertex order, are the Jacobian (no scatter pass over it)."""
         if t.mesh_plan is None:
-            segments = self.__dict__.setdefault("_mesh_segments", _skin_segments(self.rotating_weights != 0))
-            t = t._replace(mesh_plan=_mesh_plan(segments, t.weights))
+            segments = self.__dict__.setdefault("_mesh_segments", kin.skin_segments(self.rotating_weights != 0))
+            t = t._replace(mesh_plan=kin.mesh_plan(segments, t.weights))
             self.__dict__["_table_cache"][(t.weights.dtype, t.weights.device)] = t
         entry_vertex, entry_weight, joint_index, spec = t.mesh_plan
         B = H.shape[0]
@@ -570,122 +570,6 @@ class _Posing(NamedTuple):
     kinematics: kin.Kinematics
     transforms: torch.Tensor
     G: torch.Tensor | None
-
-
-def _skin_features(wT: torch.Tensor, points: torch.Tensor, last: float | None) -> torch.Tensor:
-    """Per-vertex features (B, 4R, V) [w_a x; w_a] (``last`` = 1) or (B, 3R, V) [w_a x] (None) of
-    weights wT (R, V) (contiguous) and points (B, V, 3), rows ordered (a, k): stacked transforms
-    (:func:`_stack_columns`) @ features = blended transforms applied to the points. Vertex-minor,
-    so that the broadcast product runs over long rows (a vertex-major (V, R, 4) one is 4x slower)."""
-    pts = points.transpose(1, 2)
-    pts = pts.contiguous() if last is None else torch.nn.functional.pad(pts, (0, 0, 0, 1), value=last)
-    return (wT[None, :, None] * pts[:, None]).view(pts.shape[0], -1, wT.shape[1])
-
-
-def _times_features(M: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
-    """M (B, 3, F) @ features (B|1, F, V) -> (B, 3, V); one body's features serve all B as one
-    (3B, F) @ (F, V) product (a broadcast batched product would copy them B times)."""
-    if feats.shape[0] == 1:
-        return (M.reshape(-1, M.shape[-1]) @ feats[0]).view(M.shape[0], 3, -1)
-    return torch.bmm(M, feats)
-
-
-def _features_times(feats: torch.Tensor, H: torch.Tensor) -> torch.Tensor:
-    """features (B|1, F, V) transposed @ H (B, F, C) -> (B, V, C) (plain 2D products for B = 1)."""
-    if feats.shape[0] == H.shape[0] == 1:
-        return (feats[0].T @ H[0])[None]
-    return feats.transpose(1, 2) @ H
-
-
-def _stack_columns(S: torch.Tensor) -> torch.Tensor:
-    """Transforms S (B, R, 3, c) side by side (B, 3, R c), columns ordered (a, k)."""
-    return S.permute(0, 2, 1, 3).reshape(S.shape[0], 3, -1)
-
-
-def _skin_groups(mask: torch.Tensor, overhead: float) -> list[tuple[list[int], list[int]]]:
-    """Group vertices (mask (V, R) bool: their rotating influences) for the sparse subset Jacobian:
-    (joints, vertex rows) per group. Equal influence sets first; then the two groups whose merge
-    (the union of their joints) lowers the estimated cost most, ``overhead`` + vertices x joints
-    per group, are merged while that helps."""
-    sets: dict[int, list[int]] = {}
-    for v, row in enumerate(mask.tolist()):
-        sets.setdefault(sum(1 << r for r, x in enumerate(row) if x), []).append(v)
-    groups = [[bits, verts] for bits, verts in sets.items()]
-    cost = lambda bits, n: overhead + n * bin(bits).count("1")  # noqa: E731
-    while len(groups) > 1:
-        gain, i, j = max((cost(a[0], len(a[1])) + cost(b[0], len(b[1])) - cost(a[0] | b[0], len(a[1]) + len(b[1])), i, j)
-                         for i, a in enumerate(groups) for j, b in enumerate(groups) if i < j)
-        if gain <= 0:
-            break
-        groups[i] = [groups[i][0] | groups[j][0], groups[i][1] + groups[j][1]]
-        del groups[j]
-    R = mask.shape[1]
-    return [([r for r in range(R) if bits >> r & 1], verts) for bits, verts in groups]
-
-
-def _group_plan(groups: list[tuple[list[int], list[int]]], w: torch.Tensor) -> tuple:
-    """Index tables of :meth:`BodyModel._subset_pose_jacobian` for weights w (V, R): entry rows (E,)
-    and weights (E,) (group by group, vertex by vertex, joint by joint), the groups' joints (sum s,),
-    per group (entry offset, vertices n, joints s, joint offset), and the inverse (V,) of the
-    groups' vertex order."""
-    ev, ej, joints, spec, order = [], [], [], [], []
-    for js, verts in groups:
-        spec.append((len(ev), len(verts), len(js), len(joints)))
-        ev += [v for v in verts for _ in js]
-        ej += js * len(verts)
-        joints += js
-        order += verts
-    dev = w.device
-    ev_t, ej_t = torch.tensor(ev, device=dev), torch.tensor(ej, device=dev)
-    inverse = torch.empty(len(order), dtype=torch.long)
-    inverse[torch.tensor(order, dtype=torch.long)] = torch.arange(len(order))
-    return ev_t, w[ev_t, ej_t], torch.tensor(joints, device=dev), spec, inverse.to(dev)
-
-
-def _skin_segments(mask: torch.Tensor, overhead: float = 500.0) -> list[tuple[int, int, list[int]]]:
-    """Cut the vertices (mask (P, R) bool: their rotating influences) into runs of consecutive
-    vertices for the sparse mesh Jacobian: (start, end, joints: the union over the run). Runs of
-    equal influence sets first (about a thousand), then neighbours are merged greedily while that
-    lowers the estimated cost, ``overhead`` + vertices x joints per run (one product costs about
-    as much as 500 vertex-joint blocks of 4 x 93): about 20 runs of 2.4 joints per vertex on
-    average, against 17 for the dense product."""
-    segs: list[list[int]] = []  # [start, end, joint bits]
-    for v, row in enumerate(mask.tolist()):
-        bits = sum(1 << r for r, x in enumerate(row) if x)
-        if segs and segs[-1][2] == bits:
-            segs[-1][1] = v + 1
-        else:
-            segs.append([v, v + 1, bits])
-    cost = lambda a, b, bits: overhead + (b - a) * bin(bits).count("1")  # noqa: E731
-    gain = lambda x, y: cost(*x) + cost(*y) - cost(x[0], y[1], x[2] | y[2])  # noqa: E731
-    gains = [gain(segs[i], segs[i + 1]) for i in range(len(segs) - 1)]
-    while gains:
-        i = max(range(len(gains)), key=gains.__getitem__)
-        if gains[i] <= 0:
-            break
-        right = segs.pop(i + 1)
-        segs[i] = [segs[i][0], right[1], segs[i][2] | right[2]]
-        gains.pop(i)
-        if i < len(gains):
-            gains[i] = gain(segs[i], segs[i + 1])
-        if i > 0:
-            gains[i - 1] = gain(segs[i - 1], segs[i])
-    R = mask.shape[1]
-    return [(a, b, [r for r in range(R) if bits >> r & 1]) for a, b, bits in segs]
-
-
-def _mesh_plan(segments: list[tuple[int, int, list[int]]], weights: torch.Tensor) -> tuple:
-    """Index tables of :meth:`BodyModel._mesh_pose_jacobian` for weights (P, R): entry vertices (E,)
-    and weights (E,) (run by run, vertex by vertex, joint by joint), the runs' joints (sum s,),
-    and per run (entry offset, vertices n, joints s, joint offset)."""
-    ev, ej, joints, spec = [], [], [], []
-    for a, b, js in segments:
-        spec.append((len(ev), b - a, len(js), len(joints)))
-        ev += [v for v in range(a, b) for _ in js]
-        ej += js * (b - a)
-        joints += js
-    ev_t, ej_t = torch.tensor(ev, device=weights.device), torch.tensor(ej, device=weights.device)
-    return ev_t, weights[ev_t, ej_t], torch.tensor(joints, device=weights.device), spec
 
 
 def _broadcast(a: torch.Tensor, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
