@@ -249,6 +249,12 @@ class BodyModel(nn.Module):
         k = self._kinematics(rest_joints, pose)[0]
         return _Posing(k, self._transforms(k, rest_joints), None)
 
+    def _joint_kinematics(self, rest_joints: torch.Tensor, pose: torch.Tensor) -> kin.Kinematics:
+        """Kinematics only (no skinning transforms: large batches skip them)."""
+        if pose.shape[0] <= _SMALL_BATCH:
+            return self._pose_small(rest_joints, pose, self._tables(pose.dtype, pose.device)).kinematics
+        return self._kinematics(rest_joints, pose)[0]
+
     def _pose_small(self, rest_joints: torch.Tensor, pose: torch.Tensor, t: _Tables) -> _Posing:
         E = kin.padded_slot_rotations(pose @ t.angle_map, t.K, t.K2, t.eye[:3, :3])  # (B, 3R, 3, 3)
         local = kin.local_skin_transforms(E, rest_joints.index_select(1, t.slot_joint), pose[:, :3], t.eye)
@@ -262,7 +268,7 @@ class BodyModel(nn.Module):
         """Forward kinematics of explicit rest joints (B, J, 3) with pose (B, 31): global joint
         rotations (B, J, 3, 3) and positions (B, J, 3)."""
         rest_joints, pose = _broadcast(rest_joints, pose)
-        return self._pose(rest_joints, pose).kinematics
+        return self._joint_kinematics(rest_joints, pose)
 
     def _transforms(self, k: kin.Kinematics, joints0: torch.Tensor) -> torch.Tensor:
         """Skinning transforms (B, R, 3, 4) of the rotating joints (a fixed joint's transform equals
@@ -350,12 +356,12 @@ class BodyModel(nn.Module):
     def joints(self, shape: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
         """Joints-only forward kinematics: posed joints (B, J, 3), no skinning."""
         shape, pose = _broadcast(shape, pose)
-        return self._pose(self.shape_rest_joints(shape), pose).kinematics.positions
+        return self._joint_kinematics(self.shape_rest_joints(shape), pose).positions
 
     def joint_kinematics(self, shape: torch.Tensor, pose: torch.Tensor) -> kin.Kinematics:
         """Global joint rotations (B, J, 3, 3) and positions (B, J, 3)."""
         shape, pose = _broadcast(shape, pose)
-        return self._pose(self.shape_rest_joints(shape), pose).kinematics
+        return self._joint_kinematics(self.shape_rest_joints(shape), pose)
 
     # ----------------------------------------------------------------- Jacobians
     def jacobian(self, shape: torch.Tensor, pose: torch.Tensor, vertex_indices: torch.Tensor | None = None) -> BodyJacobian:
