@@ -42,6 +42,9 @@ def main() -> None:
     ap.add_argument("--local-free-space-weight", type=float, default=None,
                     help="weight of the local optimisation's free-space term (A/B)")
     ap.add_argument("--limb-candidates", type=int, default=None, help="tracker per-limb hypotheses (A/B)")
+    ap.add_argument("--reflect", nargs="*", default=None, choices=["init", "local"],
+                    help="depth-reflected twins on (re-)initialisation / of the local result (A/B; no value: "
+                         "both off)")
     ap.add_argument("--subjects", type=int, nargs="+", default=[131, 7],
                     help="CMU subjects of the clips (default the test subjects 131 and 7; a training subject, "
                          "e.g. 6, makes a validation run and is left out of the databases)")
@@ -55,6 +58,7 @@ def main() -> None:
                            camera_known=not args.camera_unknown, db_size=args.db_size, max_trials=args.max_trials,
                            mocap=not args.no_mocap, free_space_weight=args.free_space_weight,
                            limb_candidates=args.limb_candidates,
+                           reflect=None if args.reflect is None else tuple(args.reflect),
                            local_free_space_weight=args.local_free_space_weight, subjects=tuple(args.subjects),
                            trackers=tuple(args.trackers), trials=None if args.trials is None else tuple(args.trials))
     res = run_real_motion(cfg, pictures=args.pictures)

@@ -80,6 +80,9 @@ class RealMotionConfig:
     local_free_space_weight: float | None = None
     #: the trackers' per-limb hypotheses (:class:`torchtrack.track.fusion.FusionConfig`); None: default
     limb_candidates: int | None = None
+    #: the trackers' depth-reflected twins (:mod:`torchtrack.track.continuity`): a subset of
+    #: ("init", "local") switching ``TrackerConfig.reflect_init`` / ``reflect_local`` on; None: default
+    reflect: tuple[str, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -194,6 +197,8 @@ def _track(kind: str, model, clip: RealClip, db, camera: PinholeCamera, cfg: Rea
                                                                     weight=cfg.local_free_space_weight)))
     if cfg.limb_candidates is not None:
         tc = replace(tc, fusion=replace(tc.fusion, limb_candidates=cfg.limb_candidates))
+    if cfg.reflect is not None:
+        tc = replace(tc, reflect_init="init" in cfg.reflect, reflect_local="local" in cfg.reflect)
     tracker = create_tracker(kind, model, actor, db, given, tc)
     T = clip.depth.shape[0]
     joints = torch.zeros(T, 51, 3)

@@ -63,6 +63,7 @@ from ..errors import TorchtrackError
 from ..runtime import torch_threads
 from ..sensor.camera import PinholeCamera
 from ..sensor.camera_pose import CameraPose, camera_pose_of, refresh_camera_pose
+from . import continuity as ct
 from . import fusion as fu
 from . import local_opt as lo
 from .features import camera_yaw, effector_joint_points, side_swap_permutations
@@ -388,11 +389,17 @@ class BatchTracker:
         scores decide (a local minimum is left as soon as a database pose explains the
         frame better after the same refinement)."""
         cfg = self.config
-        poses, stream = [], []
+        poses, stream, twins = [], [], {}
         for b in active:
             cand = [hyps[b]] if b in hyps and hyps[b].shape[0] else []
             if self.streams[b].pose is None and cfg.mode != "database":
                 cand.append(self._standing(b, obs[b]))
+            if cand and self.streams[b].pose is None and cfg.reflect_init:  # front/back: see .continuity
+                cand.append(ct.depth_reflect(torch.cat(cand), ct.stream_heading(obs[b])))
+            if cand and cfg.reflect_local and local is not None and b in local.streams:
+                twins[b] = len(stream) + sum(x.shape[0] for x in cand)
+                cand.append(ct.depth_reflect(local.state.poses[local.streams.index(b)][None],
+                                             ct.stream_heading(obs[b])))
             if cand:
                 c = torch.cat(cand)
                 poses.append(c)
@@ -424,12 +431,17 @@ class BatchTracker:
         pick = fu.select_best(sc, st, is_local, self.num_streams, cfg.fusion.switch_margin)
         challenger = fu.select_best(sc, st, torch.zeros_like(is_local), self.num_streams, 0.0,
                                     allowed=~is_local) if cfg.fusion.refine_challenger else None
+        other = (ct.best_other_facing(sc, st, q[:, 3], pick, allowed=~is_local) if cfg.reflect_init else None)
         out = []
         for b in active:
             s = self.streams[b]
             picks = [int(pick[b])]
             if challenger is not None and picks[0] >= 0 and is_local[picks[0]] and int(challenger[b]) >= 0:
                 picks.append(int(challenger[b]))
+            if other is not None and s.pose is None and int(other[b]) >= 0:
+                picks.append(int(other[b]))
+            if b in twins and twins[b] not in picks:
+                picks.append(twins[b])
             for i in picks:
                 if i < 0:
                     continue

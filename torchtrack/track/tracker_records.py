@@ -55,6 +55,12 @@ class TrackerConfig:
     geodesic_max_edge: float = 0.06
     #: ambiguous left/right sides are queried with swapped labels too
     side_swaps: bool = True
+    #: front/back ambiguity (:mod:`.continuity`): on (re-)initialisation every hypothesis also
+    #: competes as its depth-reflected twin (same silhouette, facing mirrored) and the best of the
+    #: other facing is refined too; with ``reflect_local`` the twin of the local result is refined
+    #: as a further candidate on every lookup frame
+    reflect_init: bool = False
+    reflect_local: bool = False
     #: re-rank ``rerank_candidates`` poses per query by the cloud's depth descriptor (databases with
     #: descriptors)
     depth_rerank: bool = True

@@ -1,0 +1,103 @@
+"""Front/back ambiguity of a single depth view: the depth-reflected twin of a pose.
+
+A depth camera sees a body's silhouette plus the depth of its visible surface. The body
+reflected across the vertical plane through its pelvis perpendicular to the horizontal
+line of sight has exactly the same silhouette (every point keeps its position across the
+line of sight and its height; only its depth is mirrored about the pelvis). A person seen
+from behind and the same person facing the camera with left and right swapped differ only
+in the (noisy, few-centimetre) relief of the visible surface: nose, toes, knee and elbow
+bends. Database lookup (five end effectors) and a cheap score often cannot tell them apart,
+and a track started facing the wrong way stays wrong for as long as the local optimisation
+explains the frame (measured on validation clips of subjects 6 and 1 that start with the back
+to the camera: 14-40 frames at 200-300 mm joint error, until a database pose fits better).
+
+:func:`depth_reflect` builds the twin in pose space: with c the heading of the line of sight
+(the camera's heading for a level camera, :func:`view_heading` in general; the convention of
+:func:`.features.camera_yaw`: 0 looks along +Y, positive turns towards -X), the reflection
+across the vertical plane with horizontal normal d = (-sin c, cos c) is
+
+    Refl_d = Rz(c) Rz(pi) M_x Rz(-c)
+
+(M_x the mirror x -> -x). A rotation about +Z only adds to the root yaw (the pelvis rotation
+is Rz(yaw) Rx(pitch) Ry(roll)); M_x swaps the left and right limbs and negates the rotations
+about axes in its plane (:func:`.pose_sources.mirror_poses`). So the twin is the mirror image
+with root yaw
+
+    yaw' = 2 c + pi - yaw
+
+and the same pelvis position (the plane passes through the pelvis). The tracker adds the twins
+of its hypotheses when it (re-)initialises and the twin of its local result on lookup frames
+(``TrackerConfig.reflect_hypotheses``); the refined scores decide.
+
+Shapes: H hypotheses, 31 pose DoF.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .pose_sources import mirror_poses
+
+__all__ = ["best_other_facing", "depth_reflect", "facing_differs", "stream_heading", "view_heading", "wrap_angle"]
+
+_YAW = 3  # root_yaw column of a pose (31,)
+
+
+def wrap_angle(a: torch.Tensor) -> torch.Tensor:
+    """Angles (...) radians wrapped into [-pi, pi)."""
+    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
+
+
+def view_heading(camera_position: torch.Tensor, pelvis: torch.Tensor) -> torch.Tensor:
+    """Heading (H,) radians of the horizontal line of sight from camera_position (3,) to pelvis
+    positions (H, 3) (same frame; :func:`.features.camera_yaw` convention: 0 along +Y, positive
+    towards -X)."""
+    d = pelvis - camera_position.to(pelvis)
+    return torch.atan2(-d[:, 0], d[:, 1])
+
+
+def depth_reflect(poses: torch.Tensor, heading: torch.Tensor | float) -> torch.Tensor:
+    """Depth-reflected twins (H, 31) of poses (H, 31) seen along heading (H,) or a float
+    (radians): the mirror images (:func:`.pose_sources.mirror_poses`) with root yaw
+    2 heading + pi - yaw (wrapped to within pi of the original yaw) and the same root
+    translation. The twin's joints are the pose's joints reflected across the vertical plane
+    through the pelvis perpendicular to the line of sight (see the module docstring)."""
+    c = torch.as_tensor(heading, dtype=poses.dtype, device=poses.device).expand(poses.shape[0])
+    out = mirror_poses(poses)
+    out[:, :3] = poses[:, :3]
+    yaw = 2 * c + math.pi - poses[:, _YAW]
+    out[:, _YAW] = poses[:, _YAW] + wrap_angle(yaw - poses[:, _YAW])
+    return out
+
+
+def facing_differs(yaw: torch.Tensor, reference: torch.Tensor | float, threshold: float = math.pi / 2) -> torch.Tensor:
+    """(H,) bool: root yaws (H,) more than ``threshold`` radians (wrapped) from ``reference``."""
+    ref = torch.as_tensor(reference, dtype=yaw.dtype, device=yaw.device)
+    return wrap_angle(yaw - ref).abs() > threshold
+
+
+def stream_heading(obs) -> torch.Tensor:
+    """Heading () radians of the line of sight from an observation's camera to its cloud centroid
+    (model space)."""
+    return view_heading(obs.camera_position, obs.centroid[None])[0]
+
+
+def best_other_facing(scores: torch.Tensor, stream: torch.Tensor, yaw: torch.Tensor, pick: torch.Tensor,
+                      allowed: torch.Tensor | None = None) -> torch.Tensor:
+    """Index (B,) of the best-scored hypothesis per stream whose root yaw differs from that of the
+    stream's pick by more than pi / 2 (-1: none, or no pick). scores, yaw (H,); stream (H,) long;
+    pick (B,) long indices into the hypotheses (-1: none); ``allowed`` (H,) bool restricts the
+    choice."""
+    out = torch.full_like(pick, -1)
+    for b in range(pick.shape[0]):
+        if int(pick[b]) < 0:
+            continue
+        ok = (stream == b) & facing_differs(yaw, yaw[pick[b]])
+        if allowed is not None:
+            ok &= allowed
+        if bool(ok.any()):
+            hs = ok.nonzero().squeeze(1)
+            out[b] = hs[torch.argmin(scores[hs])]
+    return out
