@@ -35,9 +35,9 @@ from torchtrack.track.tracker import TrackerConfig  # noqa: E402
 
 
 def run_condition(cfg: BenchmarkConfig, db_size: int, cache: str, free_space_weight: float | None = None,
-                  local_free_space_weight: float | None = None) -> dict:
+                  local_free_space_weight: float | None = None, tracker_fields: dict | None = None) -> dict:
     t0 = time.perf_counter()
-    tc = TrackerConfig()
+    tc = dataclasses.replace(TrackerConfig(), **(tracker_fields or {}))
     if free_space_weight is not None:
         tc = dataclasses.replace(tc, fusion=dataclasses.replace(tc.fusion, free_space_weight=free_space_weight))
     if local_free_space_weight is not None:
@@ -71,10 +71,17 @@ def main() -> None:
     ap.add_argument("--free-space-weight", type=float, default=None, help="tracker free-space weight (A/B)")
     ap.add_argument("--local-free-space-weight", type=float, default=None,
                     help="weight of the local optimisation's free-space term (A/B)")
+    ap.add_argument("--reflect", nargs="*", default=None, choices=["init", "local"],
+                    help="TrackerConfig.reflect_init / reflect_local on (A/B; no value: both off)")
+    ap.add_argument("--flip-margin", type=float, default=None, help="TrackerConfig.flip_margin, metres (A/B)")
     ap.add_argument("--conditions", nargs="+", default=["known", "unknown"], choices=["known", "unknown"])
     ap.add_argument("--out", default=None, help="JSON path (default bench/camera.json)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    fields = {} if args.reflect is None else {"reflect_init": "init" in args.reflect,
+                                              "reflect_local": "local" in args.reflect}
+    if args.flip_margin is not None:
+        fields["flip_margin"] = args.flip_margin
     rows = []
     for view in args.views:
         base = BenchmarkConfig(actors=tuple(args.actors), difficulties=tuple(args.difficulties), seconds=args.seconds,
@@ -82,7 +89,7 @@ def main() -> None:
         for known in [c == "known" for c in args.conditions]:
             row = run_condition(dataclasses.replace(base, camera_known=known), args.db_size, args.cache,
                                 args.free_space_weight,
-                                args.local_free_space_weight)
+                                args.local_free_space_weight, fields)
             rows.append(row)
             print(f"{view:9s} camera {row['camera']:7s}: joints {row['joint_mm']:.1f} mm "
                   f"(plain {row['joint_plain_mm']:.1f}), surface {row['surface_mm']:.1f} mm, "

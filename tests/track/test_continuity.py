@@ -66,3 +66,30 @@ def test_twin_joints_are_the_reflected_joints(body_model, m1):
             want = _reflect_points(j[h], j[h, 0], heading)[_PARTNER]
             err = (jt[h] - want).norm(dim=-1).max()
             assert err < 1e-3, (heading, h, float(err))  # 0.2 mm: hinge axes come from the rest mesh
+
+
+def test_flip_penalty_only_for_flips_of_a_tracked_body():
+    yaw = torch.tensor([0.1, 3.0, -1.4, 2.0, 0.0], dtype=torch.float64)
+    ref = torch.tensor([0.0, -3.0, 0.0, float("nan"), 3.2], dtype=torch.float64)
+    # 0.1 vs 0: same facing; 3.0 vs -3.0: 0.28 rad apart through pi; -1.4 vs 0: 1.4 < pi / 2;
+    # NaN: no track; 0.0 vs 3.2: a flip
+    pen = ct.flip_penalty(yaw, ref, 0.004)
+    assert torch.allclose(pen, torch.tensor([0.0, 0.0, 0.0, 0.0, 0.004], dtype=torch.float64))
+
+
+def test_best_other_facing():
+    scores = torch.tensor([0.010, 0.012, 0.011, 0.020, 0.009], dtype=torch.float64)
+    stream = torch.tensor([0, 0, 0, 0, 1])
+    yaw = torch.tensor([0.0, 3.1, 0.2, -3.0, 0.0], dtype=torch.float64)
+    pick = torch.tensor([0, 4])
+    other = ct.best_other_facing(scores, stream, yaw, pick)
+    assert other.tolist() == [1, -1]  # rows 1 and 3 face away from row 0; row 1 scores better
+
+
+def test_reflected_twins_drop_side_on_poses():
+    q = torch.zeros(3, 31, dtype=torch.float64)
+    q[:, 3] = torch.tensor([0.2, math.pi / 2, math.pi - 0.1], dtype=torch.float64)  # frontal, side-on, back
+    tw = ct.reflected_twins(q, 0.0, math.pi / 2)
+    assert tw.shape == (2, 31)  # the side-on twin faces the same way: dropped
+    assert torch.allclose(ct.wrap_angle(tw[:, 3]), torch.tensor([math.pi - 0.2, 0.1], dtype=torch.float64))
+    assert ct.reflected_twins(q, 0.0, 0.0).shape == (3, 31)

@@ -83,6 +83,9 @@ class RealMotionConfig:
     #: the trackers' depth-reflected twins (:mod:`torchtrack.track.continuity`): a subset of
     #: ("init", "local") switching ``TrackerConfig.reflect_init`` / ``reflect_local`` on; None: default
     reflect: tuple[str, ...] | None = None
+    #: ``TrackerConfig.reflect_min_turn`` and ``flip_margin`` (radians, metres); None: default
+    reflect_min_turn: float | None = None
+    flip_margin: float | None = None
 
 
 @dataclass(frozen=True)
@@ -199,6 +202,10 @@ def _track(kind: str, model, clip: RealClip, db, camera: PinholeCamera, cfg: Rea
         tc = replace(tc, fusion=replace(tc.fusion, limb_candidates=cfg.limb_candidates))
     if cfg.reflect is not None:
         tc = replace(tc, reflect_init="init" in cfg.reflect, reflect_local="local" in cfg.reflect)
+    if cfg.reflect_min_turn is not None:
+        tc = replace(tc, reflect_min_turn=cfg.reflect_min_turn)
+    if cfg.flip_margin is not None:
+        tc = replace(tc, flip_margin=cfg.flip_margin)
     tracker = create_tracker(kind, model, actor, db, given, tc)
     T = clip.depth.shape[0]
     joints = torch.zeros(T, 51, 3)

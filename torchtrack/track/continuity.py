@@ -40,7 +40,7 @@ import torch
 
 from .pose_sources import mirror_poses
 
-__all__ = ["best_other_facing", "depth_reflect", "facing_differs", "stream_heading", "view_heading", "wrap_angle"]
+__all__ = ["best_other_facing", "depth_reflect", "facing_differs", "flip_penalty", "reflected_twins", "stream_heading", "view_heading", "wrap_angle"]
 
 _YAW = 3  # root_yaw column of a pose (31,)
 
@@ -101,3 +101,22 @@ def best_other_facing(scores: torch.Tensor, stream: torch.Tensor, yaw: torch.Ten
             hs = ok.nonzero().squeeze(1)
             out[b] = hs[torch.argmin(scores[hs])]
     return out
+
+
+def flip_penalty(yaw: torch.Tensor, reference: torch.Tensor, margin: float) -> torch.Tensor:
+    """Score penalty (H,) metres: ``margin`` for hypotheses whose root yaw (H,) faces more than
+    pi / 2 away from the tracked yaw reference (H,) (NaN: no track, no penalty), else 0. A turn
+    of the tracked body is then followed by the local optimisation, and a database pose (or a
+    depth-reflected twin) that flips the facing must explain the frame better by ``margin``."""
+    flips = facing_differs(yaw, torch.nan_to_num(reference)) & torch.isfinite(reference)
+    return margin * flips.to(yaw.dtype)
+
+
+def reflected_twins(poses: torch.Tensor, heading: torch.Tensor | float, min_turn: float = math.pi / 2) -> torch.Tensor:
+    """The depth-reflected twins (H', 31) of poses (H, 31) (:func:`depth_reflect`) that face more
+    than ``min_turn`` radians away from their originals: a body seen nearly side-on has a twin
+    with the same facing and its near and far limbs swapped, a swap the score was measured to
+    get wrong more often than right (validation clips of subjects 6 and 1), so those are dropped
+    (``min_turn`` <= 0 keeps every twin)."""
+    twins = depth_reflect(poses, heading)
+    return twins if min_turn <= 0 else twins[facing_differs(twins[:, _YAW], poses[:, _YAW], min_turn)]

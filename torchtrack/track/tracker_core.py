@@ -395,11 +395,13 @@ class BatchTracker:
             if self.streams[b].pose is None and cfg.mode != "database":
                 cand.append(self._standing(b, obs[b]))
             if cand and self.streams[b].pose is None and cfg.reflect_init:  # front/back: see .continuity
-                cand.append(ct.depth_reflect(torch.cat(cand), ct.stream_heading(obs[b])))
+                cand.append(ct.reflected_twins(torch.cat(cand), ct.stream_heading(obs[b]), cfg.reflect_min_turn))
             if cand and cfg.reflect_local and local is not None and b in local.streams:
-                twins[b] = len(stream) + sum(x.shape[0] for x in cand)
-                cand.append(ct.depth_reflect(local.state.poses[local.streams.index(b)][None],
-                                             ct.stream_heading(obs[b])))
+                tw = ct.reflected_twins(local.state.poses[local.streams.index(b)][None], ct.stream_heading(obs[b]),
+                                        cfg.reflect_min_turn)
+                if tw.shape[0]:
+                    twins[b] = len(stream) + sum(x.shape[0] for x in cand)
+                    cand.append(tw)
             if cand:
                 c = torch.cat(cand)
                 poses.append(c)
@@ -428,7 +430,8 @@ class BatchTracker:
                 q, sc, st = torch.cat([q, cq]), torch.cat([sc, csc]), torch.cat([st, cst])
                 rows = torch.cat([rows, torch.full((cq.shape[0],), -1, dtype=torch.long)])
         is_local = rows >= 0
-        pick = fu.select_best(sc, st, is_local, self.num_streams, cfg.fusion.switch_margin)
+        pen = self._flip_penalty(q, st)
+        pick = fu.select_best(sc + pen, st, is_local, self.num_streams, cfg.fusion.switch_margin)
         challenger = fu.select_best(sc, st, torch.zeros_like(is_local), self.num_streams, 0.0,
                                     allowed=~is_local) if cfg.fusion.refine_challenger else None
         other = (ct.best_other_facing(sc, st, q[:, 3], pick, allowed=~is_local) if cfg.reflect_init else None)
@@ -449,6 +452,14 @@ class BatchTracker:
                 pose = q[i] if s.pose is None else unwrap_yaw(q[i][None], s.pose[None])[0]
                 out.append(Candidate(b, kind, pose, int(rows[i])))
         return out
+
+    def _flip_penalty(self, q: torch.Tensor, st: torch.Tensor) -> torch.Tensor:
+        """(H,) :func:`.continuity.flip_penalty` of hypotheses q (H, 31) of streams st (H,)."""
+        if self.config.flip_margin <= 0 or q.shape[0] == 0:
+            return torch.zeros(q.shape[0], dtype=q.dtype)
+        ref = torch.tensor([float("nan") if self.streams[b].pose is None else float(self.streams[b].pose[3])
+                            for b in st.tolist()], dtype=q.dtype)
+        return ct.flip_penalty(q[:, 3], ref, self.config.flip_margin)
 
     def _refine(self, obs, cands: list[Candidate], local: LocalResult | None) -> Selection:
         """Refine the candidates and keep the best per stream."""
@@ -477,7 +488,8 @@ class BatchTracker:
             q, posed = state.poses, state.posed
         sc = fu.score_hypotheses(posed, torch.arange(len(cands)), o, cfg.fusion, self.vertex_spacing).score
         is_local = torch.tensor([c.kind == "local" for c in cands])
-        pick = fu.select_best(sc, torch.tensor(st), is_local, self.num_streams, cfg.fusion.switch_margin)
+        pen = self._flip_penalty(q, torch.tensor(st))
+        pick = fu.select_best(sc + pen, torch.tensor(st), is_local, self.num_streams, cfg.fusion.switch_margin)
         keep = [int(pick[b]) for b in sorted(set(st))]
         kinds = {cands[i].stream: cands[i].kind for i in keep}
         ki = torch.tensor(keep)

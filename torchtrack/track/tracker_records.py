@@ -61,6 +61,12 @@ class TrackerConfig:
     #: as a further candidate on every lookup frame
     reflect_init: bool = False
     reflect_local: bool = False
+    #: only twins facing more than this (radians) away from their originals are tried (a body seen
+    #: side-on has a same-facing twin with near and far limbs swapped; 0: every twin)
+    reflect_min_turn: float = 1.5708
+    #: a hypothesis facing more than 90 degrees away from the tracked pose must score better than
+    #: the local result by this much more (metres; 0: no facing prior; :func:`.continuity.flip_penalty`)
+    flip_margin: float = 0.0
     #: re-rank ``rerank_candidates`` poses per query by the cloud's depth descriptor (databases with
     #: descriptors)
     depth_rerank: bool = True
