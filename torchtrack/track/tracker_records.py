@@ -58,8 +58,8 @@ class TrackerConfig:
     #: front/back ambiguity (:mod:`.continuity`): on (re-)initialisation every hypothesis also
     #: competes as its depth-reflected twin (same silhouette, facing mirrored) and the best of the
     #: other facing is refined too; with ``reflect_local`` the twin of the local result is refined
-    #: as a further candidate on every lookup frame
-    reflect_init: bool = False
+    #: as a further candidate on every lookup frame (off: worse on the validation clips)
+    reflect_init: bool = True
     reflect_local: bool = False
     #: only twins facing more than this (radians) away from their originals are tried (a body seen
     #: side-on has a same-facing twin with near and far limbs swapped; 0: every twin)
