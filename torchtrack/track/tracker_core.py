@@ -36,10 +36,10 @@ Lost track: no person in the frame gives ``lost=True``, confidence 0 and the las
 pose held, and drops the track: when somebody is seen again the tracker
 re-initialises from the database plus standing poses (facing the camera and turned
 by ``init_yaws``) and, with ``reflect_init``, their depth-reflected twins (:mod:`.continuity`;
-the best of the other facing is refined too) with ``init_iterations``. A final score above ``lost_score`` for
-``lost_after`` frames in a row also reports ``lost=True`` (confidence 0), while the
-local track continues and the database is queried on every frame until the score
-recovers (discarding a partly right track for a worse re-initialisation was measured
+the best of the other facing is refined too) with ``init_iterations``. A final score
+above ``lost_score`` for ``lost_after`` frames in a row also reports ``lost=True``
+(confidence 0), while the local track continues and the database is queried on every
+frame until the score recovers (discarding a partly right track for a worse re-initialisation was measured
 to be worse on poses the database does not cover).
 
 Ablations (``TrackerConfig.mode``): "full"; "local" (local optimisation alone, started
