@@ -35,10 +35,11 @@ Per frame and stream (:meth:`BatchTracker.step`; streams are batched stage by st
 Lost track: no person in the frame gives ``lost=True``, confidence 0 and the last
 pose held, and drops the track: when somebody is seen again the tracker
 re-initialises from the database plus standing poses (facing the camera and turned
-by ``init_yaws``) with ``init_iterations``. A final score above ``lost_score`` for
-``lost_after`` frames in a row also reports ``lost=True`` (confidence 0), while the
-local track continues and the database is queried on every frame until the score
-recovers (discarding a partly right track for a worse re-initialisation was measured
+by ``init_yaws``) and, with ``reflect_init``, their depth-reflected twins (:mod:`.continuity`;
+the best of the other facing is refined too) with ``init_iterations``. A final score
+above ``lost_score`` for ``lost_after`` frames in a row also reports ``lost=True``
+(confidence 0), while the local track continues and the database is queried on every
+frame until the score recovers (discarding a partly right track for a worse re-initialisation was measured
 to be worse on poses the database does not cover).
 
 Ablations (``TrackerConfig.mode``): "full"; "local" (local optimisation alone, started
@@ -63,6 +64,7 @@ from ..errors import TorchtrackError
 from ..runtime import torch_threads
 from ..sensor.camera import PinholeCamera
 from ..sensor.camera_pose import CameraPose, camera_pose_of, refresh_camera_pose
+from . import continuity as ct
 from . import fusion as fu
 from . import local_opt as lo
 from .features import camera_yaw, effector_joint_points, side_swap_permutations
@@ -389,11 +391,19 @@ class BatchTracker:
         scores decide (a local minimum is left as soon as a database pose explains the
         frame better after the same refinement)."""
         cfg = self.config
-        poses, stream = [], []
+        poses, stream, twins = [], [], {}
         for b in active:
             cand = [hyps[b]] if b in hyps and hyps[b].shape[0] else []
             if self.streams[b].pose is None and cfg.mode != "database":
                 cand.append(self._standing(b, obs[b]))
+            if cand and self.streams[b].pose is None and cfg.reflect_init:  # front/back: see .continuity
+                cand.append(ct.reflected_twins(torch.cat(cand), ct.stream_heading(obs[b]), cfg.reflect_min_turn))
+            if cand and cfg.reflect_local and local is not None and b in local.streams:
+                tw = ct.reflected_twins(local.state.poses[local.streams.index(b)][None], ct.stream_heading(obs[b]),
+                                        cfg.reflect_min_turn)
+                if tw.shape[0]:
+                    twins[b] = len(stream) + sum(x.shape[0] for x in cand)
+                    cand.append(tw)
             if cand:
                 c = torch.cat(cand)
                 poses.append(c)
@@ -422,15 +432,21 @@ class BatchTracker:
                 q, sc, st = torch.cat([q, cq]), torch.cat([sc, csc]), torch.cat([st, cst])
                 rows = torch.cat([rows, torch.full((cq.shape[0],), -1, dtype=torch.long)])
         is_local = rows >= 0
-        pick = fu.select_best(sc, st, is_local, self.num_streams, cfg.fusion.switch_margin)
+        pen = self._flip_penalty(q, st)
+        pick = fu.select_best(sc + pen, st, is_local, self.num_streams, cfg.fusion.switch_margin)
         challenger = fu.select_best(sc, st, torch.zeros_like(is_local), self.num_streams, 0.0,
                                     allowed=~is_local) if cfg.fusion.refine_challenger else None
+        other = (ct.best_other_facing(sc, st, q[:, 3], pick, allowed=~is_local) if cfg.reflect_init else None)
         out = []
         for b in active:
             s = self.streams[b]
             picks = [int(pick[b])]
             if challenger is not None and picks[0] >= 0 and is_local[picks[0]] and int(challenger[b]) >= 0:
                 picks.append(int(challenger[b]))
+            if other is not None and s.pose is None and int(other[b]) >= 0:
+                picks.append(int(other[b]))
+            if b in twins and twins[b] not in picks:
+                picks.append(twins[b])
             for i in picks:
                 if i < 0:
                     continue
@@ -438,6 +454,14 @@ class BatchTracker:
                 pose = q[i] if s.pose is None else unwrap_yaw(q[i][None], s.pose[None])[0]
                 out.append(Candidate(b, kind, pose, int(rows[i])))
         return out
+
+    def _flip_penalty(self, q: torch.Tensor, st: torch.Tensor) -> torch.Tensor:
+        """(H,) :func:`.continuity.flip_penalty` of hypotheses q (H, 31) of streams st (H,)."""
+        if self.config.flip_margin <= 0 or q.shape[0] == 0:
+            return torch.zeros(q.shape[0], dtype=q.dtype)
+        ref = torch.tensor([float("nan") if self.streams[b].pose is None else float(self.streams[b].pose[3])
+                            for b in st.tolist()], dtype=q.dtype)
+        return ct.flip_penalty(q[:, 3], ref, self.config.flip_margin)
 
     def _refine(self, obs, cands: list[Candidate], local: LocalResult | None) -> Selection:
         """Refine the candidates and keep the best per stream."""
@@ -466,7 +490,8 @@ class BatchTracker:
             q, posed = state.poses, state.posed
         sc = fu.score_hypotheses(posed, torch.arange(len(cands)), o, cfg.fusion, self.vertex_spacing).score
         is_local = torch.tensor([c.kind == "local" for c in cands])
-        pick = fu.select_best(sc, torch.tensor(st), is_local, self.num_streams, cfg.fusion.switch_margin)
+        pen = self._flip_penalty(q, torch.tensor(st))
+        pick = fu.select_best(sc + pen, torch.tensor(st), is_local, self.num_streams, cfg.fusion.switch_margin)
         keep = [int(pick[b]) for b in sorted(set(st))]
         kinds = {cands[i].stream: cands[i].kind for i in keep}
         ki = torch.tensor(keep)

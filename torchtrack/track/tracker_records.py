@@ -55,6 +55,18 @@ class TrackerConfig:
     geodesic_max_edge: float = 0.06
     #: ambiguous left/right sides are queried with swapped labels too
     side_swaps: bool = True
+    #: front/back ambiguity (:mod:`.continuity`): on (re-)initialisation every hypothesis also
+    #: competes as its depth-reflected twin (same silhouette, facing mirrored) and the best of the
+    #: other facing is refined too; with ``reflect_local`` the twin of the local result is refined
+    #: as a further candidate on every lookup frame (off: worse on the validation clips)
+    reflect_init: bool = True
+    reflect_local: bool = False
+    #: only twins facing more than this (radians) away from their originals are tried (a body seen
+    #: side-on has a same-facing twin with near and far limbs swapped; 0: every twin)
+    reflect_min_turn: float = 1.5708
+    #: a hypothesis facing more than 90 degrees away from the tracked pose must score better than
+    #: the local result by this much more (metres; 0: no facing prior; :func:`.continuity.flip_penalty`)
+    flip_margin: float = 0.0
     #: re-rank ``rerank_candidates`` poses per query by the cloud's depth descriptor (databases with
     #: descriptors)
     depth_rerank: bool = True
