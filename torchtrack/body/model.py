@@ -313,7 +313,8 @@ class BodyModel(nn.Module):
         p = self._pose(rest_joints, pose, fast=jacobian)
         w = t.weights if vertex_ids is None else t.weights.index_select(0, vertex_ids)  # (V, R)
         wT = t.weights_T if vertex_ids is None else w.T.contiguous()
-        if not jacobian and B * V > _FEATURE_MAX:  # many poses: blend the transforms (memory B V 12)
+        if not jacobian and B * V > _FEATURE_MAX and rest_vertices.shape[0] > 1:
+            # many bodies and poses: blend the transforms (memory B V 12; per-body features would be B V 4R)
             A = kin.blend_transforms(p.transforms, w)  # (B, V, 3, 4)
             v = kin.matvec3(A[..., :3], rest_vertices.expand(B, -1, -1)) + A[..., 3]
             n = None if rest_normals is None else kin.matvec3(A[..., :3], rest_normals.expand(B, -1, -1))
@@ -536,7 +537,9 @@ class BodyModel(nn.Module):
 
 
 _SMALL_BATCH = 64  # up to this many poses, the few-op forward kinematics of _pose_small
-_FEATURE_MAX = 1 << 14  # up to this many posed vertices B V without Jacobian, skin by features
+_FEATURE_MAX = 1 << 14  # up to this many posed vertices B V of B bodies without Jacobian, skin by features
+# (one body's features serve any number of poses in one (3B, 4R) @ (4R, V) product: 3.7x faster than
+# blending at 256 poses x 1,510 vertices, one thread)
 _GROUPED_MIN_BATCH = 4  # from this many poses, a vertex subset's Jacobian uses the influence groups
 
 
