@@ -249,7 +249,7 @@ def cloud_to_mesh(points: torch.Tensor, vertices: torch.Tensor, visible: torch.T
     N, dev = points.shape[0], points.device
     vis_ids = visible.nonzero().squeeze(1)
     k = max(1, min(k, vis_ids.numel()))
-    tree = cKDTree(vertices[vis_ids].detach().cpu().double().numpy())
+    tree = cKDTree(vertices[vis_ids].detach().cpu().double().numpy(), balanced_tree=False, compact_nodes=False)
     _, j = tree.query(points.detach().cpu().double().numpy(), k=k)
     near = vis_ids[torch.as_tensor(j, dtype=torch.long, device=dev).reshape(N, k)]  # (N, k)
     cand = face_table[near].reshape(N, -1)  # (N, k D)
