@@ -197,7 +197,7 @@ def thin_poses(descriptors: torch.Tensor, min_distance: float, kept: torch.Tenso
         ok = torch.ones(x.shape[0], dtype=torch.bool)
         if index.size:
             ok &= index.search(x, 1).sq_distances[:, 0] >= r2
-        close = torch.tril(torch.cdist(x, x) ** 2 < r2, diagonal=-1) & ok[None, :]
+        close = (torch.cdist(x, x) < min_distance).tril_(-1) & ok[None, :]  # d < r, no squares needed
         ok &= ~close.any(1)
         rows = torch.nonzero(ok).squeeze(1)
         if limit is not None:
