@@ -3,7 +3,9 @@
 Layers, reusable by the tracker: :mod:`.correspondences` (visibility, both-way closest
 points), :mod:`.energy` (d_tau residuals, analytic Jacobians, normal equations),
 :mod:`.solver` (Levenberg-Marquardt over [shape, poses], pose-only Gauss-Newton),
-:mod:`.shape_fit` (initialisation, multiscale ICP, :func:`fit_shape`), :mod:`.report`.
+:mod:`.config` (:class:`FitConfig`, the ICP levels), :mod:`.clouds` (the per-frame target
+clouds), :mod:`.icp` (the multiscale ICP loop), :mod:`.shape_fit` (initialisation, result,
+:func:`fit_shape`), :mod:`.report`.
 """
 
 from .correspondences import (CloudIndex, DepthRange, Pairs, VisibleSurface, find_pairs, observed_vertices,
