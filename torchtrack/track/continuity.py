@@ -26,8 +26,8 @@ with root yaw
     yaw' = 2 c + pi - yaw
 
 and the same pelvis position (the plane passes through the pelvis). The tracker adds the twins
-of its hypotheses when it (re-)initialises and the twin of its local result on lookup frames
-(``TrackerConfig.reflect_hypotheses``); the refined scores decide.
+of its hypotheses when it (re-)initialises (``TrackerConfig.reflect_init``, on) and, with
+``reflect_local`` (off), the twin of its local result on lookup frames; the refined scores decide.
 
 Shapes: H hypotheses, 31 pose DoF.
 """
@@ -40,7 +40,8 @@ import torch
 
 from .pose_sources import mirror_poses
 
-__all__ = ["best_other_facing", "depth_reflect", "facing_differs", "flip_penalty", "reflected_twins", "stream_heading", "view_heading", "wrap_angle"]
+__all__ = ["best_other_facing", "depth_reflect", "facing_differs", "flip_penalty", "reflected_twins", "stream_heading",
+           "view_heading", "wrap_angle"]
 
 _YAW = 3  # root_yaw column of a pose (31,)
 

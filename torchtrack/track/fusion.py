@@ -55,15 +55,8 @@ from ..fit.correspondences import CloudIndex, DepthRange, in_view
 from ..sensor.camera import PinholeCamera, Projection
 from ..sensor.segment import SegmentConfig, segment_foreground
 from .geodesic import geodesic_extrema, label_extrema
-from .local_opt import (
-    Observation,
-    Posed,
-    SpaceMap,
-    gather_rows,
-    nearest_rows,
-    point_spacing,
-    visible_mask,
-)
+from .local_opt import Posed, gather_rows, nearest_rows
+from .observation import Observation, SpaceMap, point_spacing, visible_mask
 
 log = logging.getLogger(__name__)
 
@@ -150,7 +143,8 @@ def free_space_violation(vertices: torch.Tensor, obs: Observation, cfg: FusionCo
     inside = in_view(proj, obs.camera, depth_range=obs.depth_range)
     uc, vc = u.clamp(0, W - 1), v.clamp(0, H - 1)
     seen = obs.depth.to(vertices)[vc, uc]
-    off = (obs.background_distance(vc, uc).to(vertices) - cfg.free_space_margin_px).clamp_min(0) * proj.depth / obs.camera.fx
+    off = ((obs.background_distance(vc, uc).to(vertices) - cfg.free_space_margin_px).clamp_min(0)
+           * proj.depth / obs.camera.fx)
     if obs.raw_depth is not None:  # over a removed surface (floor, wall) the point may touch it: no evidence
         raw = obs.raw_depth.to(vertices)[vc, uc]
         off = torch.where((raw > 0) & (proj.depth >= raw - cfg.occlusion_tol), torch.zeros_like(off), off)

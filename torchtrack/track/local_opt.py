@@ -22,16 +22,11 @@ direction's weights sum to 1 (a mean squared distance per direction, as in
 (:func:`torchtrack.fit.energy.robust_weights`); pairs farther than ``max_distance``
 are dropped.
 
-Visibility of a tracking vertex: its normal faces the camera and, projected into the
-segmented depth image, it falls inside the image and the segmentation's depth range and
-is not hidden behind an observed surface by more than ``occlusion_tol`` (projective test
-against the observation; cheaper than a z-buffer and right where the model's own
-occluders are wrong).
-
-Image borders and range limits are unobserved, not empty: a vertex beyond them (or
-within ``border_margin_px`` of the border, ``range_margin`` of the range limits) has no
-data by construction, so it gets no mesh -> cloud pair, which would pull the body into
-the frame; it still serves as a cloud -> mesh candidate when visible.
+Visibility of a tracking vertex and the observed volume (image borders and range limits are
+unobserved, not empty) are :mod:`.observation`'s: a vertex outside the observed volume by
+``border_margin_px`` / ``range_margin`` has no data by construction, so it gets no mesh ->
+cloud pair, which would pull the body into the frame; it still serves as a cloud -> mesh
+candidate when visible.
 
 Step control (per stream, no host sync): Levenberg-Marquardt damping ``mu``; the
 pairs are rebuilt at every iteration; a step is kept when the energy of the
@@ -60,11 +55,10 @@ from scipy.spatial import cKDTree
 
 from ..body import kinematics as kin
 from ..body import skeleton as sk
-from ..fit.correspondences import CloudIndex, DepthRange, in_view
+from ..fit.correspondences import in_view
 from ..fit.energy import TAU, robust_cost, robust_weights
-from ..sensor.camera import PinholeCamera, Projection
-from .free_space import (FreeSpaceConfig, free_space_energy, free_space_pairs,
-                         free_space_system, silhouette_distance)
+from .free_space import FreeSpaceConfig, free_space_energy, free_space_pairs, free_space_system
+from .observation import Observation, SpaceMap, hidden_mask, in_view_mask, point_spacing, visible_mask
 
 __all__ = [
     "BodyTemplate",
@@ -132,106 +126,6 @@ class LocalOptConfig:
     limits: bool = True
     #: the free-space term (:mod:`.free_space`): model points over pixels the depth shows empty
     free_space: FreeSpaceConfig = field(default_factory=FreeSpaceConfig)
-
-
-class SpaceMap(NamedTuple):
-    """Axis-aligned scaling about an origin between the world and the *model space* the
-    tracker works in: model = origin + scale * (world - origin). Identity for the
-    personalised tracker; the Baak-style baseline scales the cloud to the mean body.
-    origin (3,), scale (3,)."""
-
-    origin: torch.Tensor
-    scale: torch.Tensor
-
-    @classmethod
-    def identity(cls, dtype=torch.float32, device=None) -> SpaceMap:
-        return cls(torch.zeros(3, dtype=dtype, device=device), torch.ones(3, dtype=dtype, device=device))
-
-    def to_model(self, world: torch.Tensor) -> torch.Tensor:
-        """World points (..., 3) -> model space."""
-        o, s = self.origin.to(world), self.scale.to(world)
-        return o + s * (world - o)
-
-    def to_world(self, model: torch.Tensor) -> torch.Tensor:
-        """Model-space points (..., 3) -> world."""
-        o, s = self.origin.to(model), self.scale.to(model)
-        return o + (model - o) / s
-
-
-#: segment_foreground's default range gate, looked up once (an Observation is made per frame)
-_SEGMENTATION_RANGE = functools.lru_cache(maxsize=1)(DepthRange.of_segmentation)
-
-
-@dataclass
-class Observation:
-    """One stream's segmented frame, as the optimiser and the fusion see it.
-
-    points (N, 3) model space (at most a few thousand, subsampled); index: their k-d tree;
-    centroid (3,); depth (H, W) the segmented depth (0 outside the person) for the
-    projective occlusion test; camera; space (the world <-> model map); camera_position
-    (3,) in model space; generator: the stream's random source for pair sampling;
-    spacing: typical distance between neighbouring points of ``points`` (metres);
-    depth_range: the camera-z range the segmentation kept (default: segment_foreground's);
-    raw_depth: the frame's depth (H, W) before segmentation (None: unknown), for the free-space test;
-    background_px: distance (H, W) in pixels to the nearest person pixel (None: computed on use).
-    """
-
-    points: torch.Tensor
-    index: CloudIndex
-    centroid: torch.Tensor
-    depth: torch.Tensor
-    camera: PinholeCamera
-    space: SpaceMap
-    camera_position: torch.Tensor
-    generator: torch.Generator
-    spacing: float = 0.0
-    depth_range: DepthRange = field(default_factory=_SEGMENTATION_RANGE)
-    raw_depth: torch.Tensor | None = None
-    background_px: torch.Tensor | None = None
-    #: cached model -> camera affine maps {(dtype, device): (A (3, 3), b (3,), f (2,), c (2,))}
-    _projector: dict = field(default_factory=dict, repr=False, compare=False)
-
-    def background_distance(self, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
-        """Pixels (...) float32 from pixels (rows, cols) (...) long to the nearest person pixel
-        (:meth:`background_map` there)."""
-        return self.background_map().to(rows.device)[rows, cols]
-
-    def background_map(self) -> torch.Tensor:
-        """The distance map (H, W) (``background_px``, computed on first use)."""
-        if self.background_px is None:
-            self.background_px = silhouette_distance(self.depth > 0)
-        return self.background_px
-
-    def project(self, vertices: torch.Tensor) -> Projection:
-        """Model-space points (..., 3) -> the camera's Projection (pixels (..., 2), depth (...)):
-        ``space.to_world`` then ``camera.project`` folded into one affine map (cached per dtype
-        and device), x_cam = A x_model + b, with A = R diag(1 / s) and b = R o (1 - 1 / s) + t."""
-        key = (vertices.dtype, vertices.device)
-        maps = self._projector.get(key)
-        if maps is None:
-            T = self.camera.T_cam_from_world.to(torch.float64)
-            o, s = self.space.origin.detach().cpu().double(), self.space.scale.detach().cpu().double()
-            R = T[:3, :3]
-            A = R / s[None, :]
-            b = R @ (o * (1 - 1 / s)) + T[:3, 3]
-            f = torch.tensor([self.camera.fx, self.camera.fy], dtype=torch.float64)
-            c = torch.tensor([self.camera.cx, self.camera.cy], dtype=torch.float64)
-            maps = tuple(x.to(device=vertices.device, dtype=vertices.dtype) for x in (A.T.contiguous(), b, f, c))
-            self._projector[key] = maps
-        At, b, f, c = maps
-        pc = vertices @ At + b
-        z = pc[..., 2]
-        return Projection(pc[..., :2] / z[..., None] * f + c, z)
-
-
-def point_spacing(points: torch.Tensor, index: CloudIndex | None = None, sample: int = 64) -> float:
-    """Median nearest-neighbour distance (metres) of points (N, 3), from a spread sample of them."""
-    if points.shape[0] < 2:
-        return 0.0
-    idx = torch.linspace(0, points.shape[0] - 1, min(sample, points.shape[0])).round().long()
-    tree = (index or CloudIndex(points)).tree
-    d, _ = tree.query(points[idx].detach().cpu().double().numpy(), k=2)
-    return float(np.median(d[:, 1]))
 
 
 class BodyTemplate(NamedTuple):
@@ -327,38 +221,6 @@ def pose_body(model, template: BodyTemplate, pose: torch.Tensor, jacobian: bool 
     return Posed(out.vertices, out.normals, out.kinematics.positions, out.transforms, out.jacobian)
 
 
-def in_view_mask(vertices: torch.Tensor, obs: Observation, margin_px: float = 0.0,
-                 range_margin: float = 0.0) -> torch.Tensor:
-    """Vertices (..., M) bool (model space (..., M, 3)) inside the volume the stream's camera
-    observes: ``margin_px`` pixels inside the image, ``range_margin`` metres inside the
-    depth range (see :func:`torchtrack.fit.correspondences.in_view`)."""
-    return in_view(obs.project(vertices), obs.camera, border_px=margin_px, depth_range=obs.depth_range,
-                   range_margin=range_margin)
-
-
-def visible_mask(vertices: torch.Tensor, normals: torch.Tensor, obs: Observation, tol: float,
-                 occlusion: bool = True, proj: Projection | None = None) -> torch.Tensor:
-    """Visible tracking vertices (..., M) bool of one stream: facing the camera, inside the image
-    and the depth range (a part beyond the image border or the range limits is not observed,
-    so it must not be pulled into view) and not hidden behind the observed surface by more
-    than ``tol`` (vertices, normals (..., M, 3) model space). ``occlusion=False`` skips the
-    hidden test; ``proj``: ``obs.project(vertices)`` when the caller has it."""
-    facing = ((vertices - obs.camera_position.to(vertices)) * normals).sum(-1) < 0
-    proj = obs.project(vertices) if proj is None else proj
-    inside = in_view(proj, obs.camera, depth_range=obs.depth_range)
-    if not occlusion:
-        return facing & inside
-    return facing & inside & ~_hidden(proj, obs, tol)
-
-
-def _hidden(proj: Projection, obs: Observation, tol: float) -> torch.Tensor:
-    """Projected points (...) bool behind the observed (segmented) surface by more than ``tol``."""
-    H, W = obs.depth.shape
-    uv = proj.pixels.round().long()
-    seen = obs.depth.to(proj.depth)[uv[..., 1].clamp(0, H - 1), uv[..., 0].clamp(0, W - 1)]
-    return (seen > 0) & (seen < proj.depth - tol)
-
-
 class PairBatch(NamedTuple):
     """Pairs of B streams, n per stream (padded): vertex (B, n) long index into the tracking
     vertices; target (B, n, 3); point (B, n) bool point-to-point mode; weight (B, n) the
@@ -443,7 +305,7 @@ def _stream_masks(v: torch.Tensor, normals: torch.Tensor, obs: Observation, cfg:
     those visible but for the occlusion test)."""
     proj = obs.project(v)
     seen = visible_mask(v, normals, obs, cfg.occlusion_tol, occlusion=False, proj=proj)
-    vis = seen & ~_hidden(proj, obs, cfg.occlusion_tol)
+    vis = seen & ~hidden_mask(proj, obs, cfg.occlusion_tol)
     observed = in_view(proj, obs.camera, border_px=cfg.border_margin_px, depth_range=obs.depth_range,
                        range_margin=cfg.range_margin)
     return vis, observed, seen if cfg.cloud_to_hidden else vis

@@ -6,8 +6,8 @@ The tracker itself (stages, state, batching) is :mod:`.tracker_core`; its record
 """
 
 from .builders import TRACKER_KINDS, create_tracker
-from .tracker_core import BatchTracker, StreamState, Tracker
-from .tracker_records import MODES, StageTimings, TrackerConfig, TrackResult
+from .tracker_core import BatchTracker, Tracker
+from .tracker_records import MODES, StageTimings, StreamState, TrackerConfig, TrackResult
 
 __all__ = ["MODES", "TRACKER_KINDS", "BatchTracker", "StageTimings", "StreamState", "TrackResult", "Tracker",
            "TrackerConfig", "create_tracker"]

@@ -53,7 +53,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 
 import torch
 
@@ -70,63 +70,12 @@ from . import local_opt as lo
 from .features import camera_yaw, effector_joint_points, side_swap_permutations
 from .geodesic import label_by_reference
 from .smoothing import OneEuroFilter, constant_velocity, unwrap_yaw
-from .tracker_records import (MODES, Candidate, LocalResult, Selection, StageClock, StageTimings, TrackerConfig,
-                              TrackResult)
+from .tracker_records import (MODES, Candidate, LocalResult, Selection, StageClock, StageTimings, StreamState,
+                              TrackerConfig, TrackResult)
 
 log = logging.getLogger(__name__)
 
 __all__ = ["MODES", "BatchTracker", "StageTimings", "StreamState", "TrackResult", "Tracker", "TrackerConfig"]
-
-
-@dataclass
-class StreamState:
-    """Tracking state of one stream (small, fixed size: memory stays flat). Subclasses of the
-    tracker change it through the methods below."""
-
-    actor: Actor
-    database: object | None
-    camera: PinholeCamera
-    template: lo.BodyTemplate
-    rest_vertices: torch.Tensor
-    space: lo.SpaceMap
-    generator: torch.Generator
-    gate: fu.SceneGate | None = None
-    bbox: tuple | None = None
-    pose: torch.Tensor | None = None  # (31,) model space, unfiltered
-    before: torch.Tensor | None = None
-    held: TrackResult | None = None
-    frame: int = 0
-    bad: int = 0
-    centre: torch.Tensor | None = None  # (3,) world pelvis of the last tracked frame
-    observation: lo.Observation | None = None
-    filter: OneEuroFilter = field(default_factory=OneEuroFilter)
-    calibrated: bool = True
-    score_level: float | None = None  # running level of the final score while tracked (metres)
-    since_lookup: int = 0
-    intrinsics: PinholeCamera | None = None  # the camera as given
-    camera_pose: CameraPose | None = None  # None until estimated from the depth
-
-    def forget_track(self) -> None:
-        """No track any more: the next frame with somebody re-initialises."""
-        self.pose, self.before, self.bad, self.score_level = None, None, 0, None
-
-    def set_camera_pose(self, pose: CameraPose) -> None:
-        """A new camera pose, so a new world frame: everything that lives in the old one goes."""
-        self.camera_pose, self.camera = pose, pose.apply(self.intrinsics)
-        self.gate, self.bbox, self.centre = None, None, None
-        self.forget_track()
-        self.held = None  # a held result lives in the old world frame
-        self.filter.reset()
-
-    def set_space(self, space: lo.SpaceMap, calibrated: bool) -> None:
-        """Work in the model space ``space`` from now on (``calibrated``: its scale is measured)."""
-        self.space, self.calibrated = space, calibrated
-
-    def retrack_frame(self) -> None:
-        """Undo the last frame's result so that the same frame is tracked again from scratch."""
-        self.pose, self.before, self.held, self.bad = None, None, None, 0
-        self.frame -= 1
-        self.filter.reset()
 
 
 class BatchTracker:

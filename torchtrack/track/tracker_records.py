@@ -1,7 +1,8 @@
 """Typed records of the tracker: its settings (:class:`TrackerConfig`), the per-stage
 timings of a step (:class:`StageTimings`, measured by a :class:`StageClock`), what the
-stages hand on (:class:`LocalResult`, :class:`Candidate`, :class:`Selection`) and one
-stream's result (:class:`TrackResult`). The stages are described in :mod:`.tracker_core`."""
+stages hand on (:class:`LocalResult`, :class:`Candidate`, :class:`Selection`), one
+stream's result (:class:`TrackResult`) and its state between frames (:class:`StreamState`).
+The stages are described in :mod:`.tracker_core`."""
 
 from __future__ import annotations
 
@@ -11,14 +12,17 @@ from typing import NamedTuple
 
 import torch
 
+from ..body import Actor
 from ..errors import TorchtrackError
+from ..sensor.camera import PinholeCamera
+from ..sensor.camera_pose import CameraPose
 from ..sensor.segment import SegmentConfig
 from . import fusion as fu
 from . import local_opt as lo
-from .smoothing import OneEuroConfig
+from .smoothing import OneEuroConfig, OneEuroFilter
 
-__all__ = ["MODES", "STAGES", "Candidate", "LocalResult", "Selection", "StageClock", "StageTimings", "TrackResult",
-           "TrackerConfig"]
+__all__ = ["MODES", "STAGES", "Candidate", "LocalResult", "Selection", "StageClock", "StageTimings", "StreamState",
+           "TrackResult", "TrackerConfig"]
 
 MODES = ("full", "local", "database")
 STAGES = ("segment", "features", "lookup", "local", "fusion", "refine", "output")
@@ -204,3 +208,54 @@ class TrackResult:
             raise TorchtrackError("this result carries no camera pose")
         T = self.T_cam_from_world.to(self.joints)
         return self.joints @ T[:3, :3].T + T[:3, 3]
+
+
+@dataclass
+class StreamState:
+    """Tracking state of one stream (small, fixed size: memory stays flat). Subclasses of the
+    tracker change it through the methods below."""
+
+    actor: Actor
+    database: object | None
+    camera: PinholeCamera
+    template: lo.BodyTemplate
+    rest_vertices: torch.Tensor
+    space: lo.SpaceMap
+    generator: torch.Generator
+    gate: fu.SceneGate | None = None
+    bbox: tuple | None = None
+    pose: torch.Tensor | None = None  # (31,) model space, unfiltered
+    before: torch.Tensor | None = None
+    held: TrackResult | None = None
+    frame: int = 0
+    bad: int = 0
+    centre: torch.Tensor | None = None  # (3,) world pelvis of the last tracked frame
+    observation: lo.Observation | None = None
+    filter: OneEuroFilter = field(default_factory=OneEuroFilter)
+    calibrated: bool = True
+    score_level: float | None = None  # running level of the final score while tracked (metres)
+    since_lookup: int = 0
+    intrinsics: PinholeCamera | None = None  # the camera as given
+    camera_pose: CameraPose | None = None  # None until estimated from the depth
+
+    def forget_track(self) -> None:
+        """No track any more: the next frame with somebody re-initialises."""
+        self.pose, self.before, self.bad, self.score_level = None, None, 0, None
+
+    def set_camera_pose(self, pose: CameraPose) -> None:
+        """A new camera pose, so a new world frame: everything that lives in the old one goes."""
+        self.camera_pose, self.camera = pose, pose.apply(self.intrinsics)
+        self.gate, self.bbox, self.centre = None, None, None
+        self.forget_track()
+        self.held = None  # a held result lives in the old world frame
+        self.filter.reset()
+
+    def set_space(self, space: lo.SpaceMap, calibrated: bool) -> None:
+        """Work in the model space ``space`` from now on (``calibrated``: its scale is measured)."""
+        self.space, self.calibrated = space, calibrated
+
+    def retrack_frame(self) -> None:
+        """Undo the last frame's result so that the same frame is tracked again from scratch."""
+        self.pose, self.before, self.held, self.bad = None, None, None, 0
+        self.frame -= 1
+        self.filter.reset()
