@@ -32,12 +32,14 @@ from torchtrack import bench_report  # noqa: E402
 from torchtrack.evaluate.benchmark import CAMERA_VIEWS, BenchmarkConfig, run_benchmark  # noqa: E402
 from torchtrack.track.builders import tracker_builder  # noqa: E402
 from torchtrack.track.tracker import TrackerConfig  # noqa: E402
+from torchtrack.track.tracker_records import with_overrides  # noqa: E402
 
 
 def run_condition(cfg: BenchmarkConfig, db_size: int, cache: str, free_space_weight: float | None = None,
-                  local_free_space_weight: float | None = None, tracker_fields: dict | None = None) -> dict:
+                  local_free_space_weight: float | None = None, tracker_fields: dict | None = None,
+                  overrides: tuple[str, ...] = ()) -> dict:
     t0 = time.perf_counter()
-    tc = dataclasses.replace(TrackerConfig(), **(tracker_fields or {}))
+    tc = with_overrides(dataclasses.replace(TrackerConfig(), **(tracker_fields or {})), overrides)
     if free_space_weight is not None:
         tc = dataclasses.replace(tc, fusion=dataclasses.replace(tc.fusion, free_space_weight=free_space_weight))
     if local_free_space_weight is not None:
@@ -74,6 +76,8 @@ def main() -> None:
     ap.add_argument("--reflect", nargs="*", default=None, choices=["init", "local"],
                     help="TrackerConfig.reflect_init / reflect_local on (A/B; no value: both off)")
     ap.add_argument("--flip-margin", type=float, default=None, help="TrackerConfig.flip_margin, metres (A/B)")
+    ap.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE",
+                    help="TrackerConfig fields, e.g. init_candidates=4 fusion.challengers=2 (A/B)")
     ap.add_argument("--conditions", nargs="+", default=["known", "unknown"], choices=["known", "unknown"])
     ap.add_argument("--out", default=None, help="JSON path (default bench/camera.json)")
     args = ap.parse_args()
@@ -89,7 +93,7 @@ def main() -> None:
         for known in [c == "known" for c in args.conditions]:
             row = run_condition(dataclasses.replace(base, camera_known=known), args.db_size, args.cache,
                                 args.free_space_weight,
-                                args.local_free_space_weight, fields)
+                                args.local_free_space_weight, fields, tuple(args.set))
             rows.append(row)
             print(f"{view:9s} camera {row['camera']:7s}: joints {row['joint_mm']:.1f} mm "
                   f"(plain {row['joint_plain_mm']:.1f}), surface {row['surface_mm']:.1f} mm, "

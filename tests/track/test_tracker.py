@@ -238,3 +238,13 @@ def test_cli_track_writes_every_output(body_model, m1, small_db, camera, clip, t
                              "--out", str(out)])
     with pytest.raises(TorchtrackError):
         bad.func(bad)
+
+
+def test_more_init_candidates_never_start_worse(body_model, m1, small_db, camera, moving_clip):
+    """Refining the 4 best-scored start hypotheses is a superset of refining the best one (the
+    same rows, the same iterations), and the refined scores pick: the start can only score better."""
+    scores = {}
+    for n in (1, 4):
+        tracker = Tracker(body_model, m1, small_db, camera, TrackerConfig(init_candidates=n))
+        scores[n] = tracker.step(moving_clip.depth[0]).score
+    assert scores[4] <= scores[1] + 1e-6, scores

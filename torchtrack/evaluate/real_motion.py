@@ -86,6 +86,8 @@ class RealMotionConfig:
     #: ``TrackerConfig.reflect_min_turn`` and ``flip_margin`` (radians, metres); None: default
     reflect_min_turn: float | None = None
     flip_margin: float | None = None
+    #: further ``TrackerConfig`` fields, "field=value" (:func:`torchtrack.track.tracker_records.with_overrides`)
+    tracker_overrides: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -189,6 +191,7 @@ def _track(kind: str, model, clip: RealClip, db, camera: PinholeCamera, cfg: Rea
     """One tracker over one clip: (row of joint/surface errors (mm), lost frames, fps; the tracked
     joints (T, 51, 3) in the true world)."""
     from ..track.tracker import TrackerConfig, create_tracker
+    from ..track.tracker_records import with_overrides
 
     actor = Actor.benchmark(model, clip.actor)
     given = camera if cfg.camera_known else camera.with_extrinsics(np.eye(4))
@@ -206,6 +209,7 @@ def _track(kind: str, model, clip: RealClip, db, camera: PinholeCamera, cfg: Rea
         tc = replace(tc, reflect_min_turn=cfg.reflect_min_turn)
     if cfg.flip_margin is not None:
         tc = replace(tc, flip_margin=cfg.flip_margin)
+    tc = with_overrides(tc, cfg.tracker_overrides)
     tracker = create_tracker(kind, model, actor, db, given, tc)
     T = clip.depth.shape[0]
     joints = torch.zeros(T, 51, 3)

@@ -98,6 +98,8 @@ class FusionConfig:
     switch_margin: float = 0.002
     #: also refine the best database pose when the local result wins (the refined scores decide)
     refine_challenger: bool = True
+    #: how many of the best-scored database poses are refined as challengers (with ``refine_challenger``)
+    challengers: int = 1
     #: confidence is 1 at or below ``score_good`` and 0 at or above ``score_bad`` (metres)
     score_good: float = 0.012
     score_bad: float = 0.05
@@ -307,6 +309,17 @@ def select_best(scores: torch.Tensor, stream: torch.Tensor, is_local: torch.Tens
         if hs.numel() and bool(torch.isfinite(eff[hs]).any()):
             best[b] = hs[torch.argmin(eff[hs])]
     return best
+
+
+def best_of_stream(scores: torch.Tensor, stream: torch.Tensor, b: int, n: int,
+                   allowed: torch.Tensor | None = None) -> list[int]:
+    """Indices of the (at most) ``n`` best-scored hypotheses of stream ``b``, best first: scores
+    (H,), stream (H,) long; ``allowed`` (H,) bool restricts the choice."""
+    ok = stream == b
+    if allowed is not None:
+        ok = ok & allowed
+    hs = ok.nonzero().squeeze(1)
+    return hs[torch.argsort(scores[hs], stable=True)[:n]].tolist()
 
 
 # ------------------------------------------------------------------ observation

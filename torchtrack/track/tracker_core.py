@@ -383,20 +383,20 @@ class BatchTracker:
         is_local = rows >= 0
         pen = self._flip_penalty(q, st)
         pick = fu.select_best(sc + pen, st, is_local, self.num_streams, cfg.fusion.switch_margin)
-        challenger = fu.select_best(sc, st, torch.zeros_like(is_local), self.num_streams, 0.0,
-                                    allowed=~is_local) if cfg.fusion.refine_challenger else None
         other = (ct.best_other_facing(sc, st, q[:, 3], pick, allowed=~is_local) if cfg.reflect_init else None)
         out = []
         for b in active:
             s = self.streams[b]
             picks = [int(pick[b])]
-            if challenger is not None and picks[0] >= 0 and is_local[picks[0]] and int(challenger[b]) >= 0:
-                picks.append(int(challenger[b]))
+            if picks[0] >= 0 and s.pose is None and cfg.init_candidates > 1:
+                picks += fu.best_of_stream(sc, st, b, cfg.init_candidates, allowed=~is_local)
+            elif picks[0] >= 0 and is_local[picks[0]] and cfg.fusion.refine_challenger:
+                picks += fu.best_of_stream(sc, st, b, cfg.fusion.challengers, allowed=~is_local)
             if other is not None and s.pose is None and int(other[b]) >= 0:
                 picks.append(int(other[b]))
-            if b in twins and twins[b] not in picks:
+            if b in twins:
                 picks.append(twins[b])
-            for i in picks:
+            for i in dict.fromkeys(picks):  # distinct, in order
                 if i < 0:
                     continue
                 kind = "local" if is_local[i] else ("init" if s.pose is None else "database")
@@ -406,11 +406,24 @@ class BatchTracker:
 
     def _flip_penalty(self, q: torch.Tensor, st: torch.Tensor) -> torch.Tensor:
         """(H,) :func:`.continuity.flip_penalty` of hypotheses q (H, 31) of streams st (H,)."""
-        if self.config.flip_margin <= 0 or q.shape[0] == 0:
+        c = self.config
+        if (c.flip_margin <= 0 and c.reinit_flip_margin <= 0) or q.shape[0] == 0:
             return torch.zeros(q.shape[0], dtype=q.dtype)
-        ref = torch.tensor([float("nan") if self.streams[b].pose is None else float(self.streams[b].pose[3])
-                            for b in st.tolist()], dtype=q.dtype)
-        return ct.flip_penalty(q[:, 3], ref, self.config.flip_margin)
+        ref = {b: self._facing_reference(b) for b in set(st.tolist())}
+        yaw = torch.tensor([ref[b][0] for b in st.tolist()], dtype=q.dtype)
+        margin = torch.tensor([ref[b][1] for b in st.tolist()], dtype=q.dtype)
+        return ct.flip_penalty(q[:, 3], yaw, 1.0) * margin
+
+    def _facing_reference(self, b: int) -> tuple[float, float]:
+        """(root yaw, margin) of stream b's facing prior: its tracked pose with ``flip_margin``; on a
+        re-initialisation soon after a track, the last tracked pose with ``reinit_flip_margin``;
+        else (NaN, 0)."""
+        s, c = self.streams[b], self.config
+        if s.pose is not None:
+            return float(s.pose[3]), c.flip_margin
+        if s.held is not None and s.frame - s.held.frame <= c.reinit_memory:
+            return float(s.held.pose[3]), c.reinit_flip_margin
+        return float("nan"), 0.0
 
     def _refine(self, obs, cands: list[Candidate], local: LocalResult | None) -> Selection:
         """Refine the candidates and keep the best per stream."""

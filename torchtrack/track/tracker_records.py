@@ -6,7 +6,10 @@ The stages are described in :mod:`.tracker_core`."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -22,7 +25,7 @@ from . import local_opt as lo
 from .smoothing import OneEuroConfig, OneEuroFilter
 
 __all__ = ["MODES", "STAGES", "Candidate", "LocalResult", "Selection", "StageClock", "StageTimings", "StreamState",
-           "TrackResult", "TrackerConfig"]
+           "TrackResult", "TrackerConfig", "with_overrides"]
 
 MODES = ("full", "local", "database")
 STAGES = ("segment", "features", "lookup", "local", "fusion", "refine", "output")
@@ -45,6 +48,10 @@ class TrackerConfig:
     refine_iterations: int = 1
     database_iterations: int = 3
     init_iterations: int = 6
+    #: on (re-)initialisation the ``init_candidates`` best-scored hypotheses are refined (with
+    #: ``init_iterations``) and the refined scores pick the start (the score before refinement is
+    #: a poor judge of a rough database pose)
+    init_candidates: int = 1
     #: headings (radians) of the extra standing poses tried on (re-)initialisation, besides facing
     #: the camera
     init_yaws: tuple[float, ...] = (1.5708, -1.5708, 3.1416)
@@ -71,6 +78,11 @@ class TrackerConfig:
     #: a hypothesis facing more than 90 degrees away from the tracked pose must score better than
     #: the local result by this much more (metres; 0: no facing prior; :func:`.continuity.flip_penalty`)
     flip_margin: float = 0.0
+    #: the same prior on re-initialisation within ``reinit_memory`` frames of the last tracked frame,
+    #: against that frame's facing (a body that left the view briefly rarely comes back turned
+    #: round); metres, 0: none
+    reinit_flip_margin: float = 0.0
+    reinit_memory: int = 30
     #: re-rank ``rerank_candidates`` poses per query by the cloud's depth descriptor (databases with
     #: descriptors)
     depth_rerank: bool = True
@@ -113,6 +125,41 @@ class TrackerConfig:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise TorchtrackError(f"tracker mode must be one of {MODES}, got {self.mode!r}")
+
+
+def with_overrides(config, assignments: Sequence[str]):
+    """A copy of the frozen dataclass ``config`` (e.g. a :class:`TrackerConfig`) with
+    ``"field=value"`` assignments applied, dotted for nested configs
+    (``"fusion.challengers=2"``, ``"reflect_init=false"``, ``"init_yaws=[1.57, -1.57]"``).
+    Values are JSON (``true``, ``null``, numbers, lists: tuples where the field holds one);
+    anything else is taken as a string. An unknown field names the fields there are."""
+    for text in assignments:
+        name, sep, raw = text.partition("=")
+        if not sep or not name.strip():
+            raise TorchtrackError(f"config override {text!r}: expected FIELD=VALUE")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        config = _assign(config, name.strip().split("."), value, text)
+    return config
+
+
+def _assign(obj, path: list[str], value, text: str):
+    names = [f.name for f in dataclasses.fields(obj)]
+    if path[0] not in names:
+        raise TorchtrackError(f"config override {text!r}: {type(obj).__name__} has no field {path[0]!r} "
+                              f"(fields: {', '.join(names)})")
+    old = getattr(obj, path[0])
+    if len(path) > 1:
+        if not dataclasses.is_dataclass(old):
+            raise TorchtrackError(f"config override {text!r}: {path[0]!r} is not a nested config")
+        value = _assign(old, path[1:], value, text)
+    elif isinstance(old, tuple) and isinstance(value, list):
+        value = tuple(value)
+    elif isinstance(old, float) and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    return dataclasses.replace(obj, **{path[0]: value})
 
 
 @dataclass(frozen=True)
