@@ -77,13 +77,17 @@ def test_flip_penalty_only_for_flips_of_a_tracked_body():
     assert torch.allclose(pen, torch.tensor([0.0, 0.0, 0.0, 0.0, 0.004], dtype=torch.float64))
 
 
-def test_best_other_facing():
+def test_best_of_the_other_facing():
+    from torchtrack.track.fusion import best_of_stream
+
     scores = torch.tensor([0.010, 0.012, 0.011, 0.020, 0.009], dtype=torch.float64)
     stream = torch.tensor([0, 0, 0, 0, 1])
     yaw = torch.tensor([0.0, 3.1, 0.2, -3.0, 0.0], dtype=torch.float64)
-    pick = torch.tensor([0, 4])
-    other = ct.best_other_facing(scores, stream, yaw, pick)
-    assert other.tolist() == [1, -1]  # rows 1 and 3 face away from row 0; row 1 scores better
+    away = ct.facing_differs(yaw, yaw[0])
+    assert away.tolist() == [False, True, False, True, False]
+    assert best_of_stream(scores, stream, 0, 1, away) == [1]  # rows 1 and 3 face away; row 1 scores better
+    assert best_of_stream(scores, stream, 0, 4, away) == [1, 3]
+    assert best_of_stream(scores, stream, 1, 1, ct.facing_differs(yaw, yaw[4]) & (stream == 1)) == []
 
 
 def test_reflected_twins_drop_side_on_poses():

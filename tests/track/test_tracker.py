@@ -24,14 +24,16 @@ from torchtrack.track.tracker import (
 EV = list(sk.EVAL_JOINT_INDICES)
 
 
-def _clip(model, actor, camera, difficulty, seconds, start=0.0):
+def _clip(model, actor, camera, difficulty, seconds, start=0.0, turn=0.0):
+    """A rendered clip of take 2; ``turn`` (radians) is added to every frame's heading."""
     from torchtrack.synth.dataset import render_clip
     from torchtrack.synth.motions import generate_motion, ground_poses, take_seed
 
     mo = generate_motion(difficulty, seconds + start, take_seed(0, 2, difficulty), model=model)
     first = round(start * mo.fps)
     with torch.no_grad():
-        q = ground_poses(model, actor.rest_vertices, mo.poses, mo.lift)[first:]
+        q = ground_poses(model, actor.rest_vertices, mo.poses, mo.lift)[first:].clone()
+        q[:, 3] += turn
         joints = model.pose_rest(actor.rest_vertices[None].expand(q.shape[0], -1, -1), q, normals=False).joints
     depth = render_clip(model, actor, q, camera, planes=default_room()).depth
     return SimpleNamespace(poses=q, joints=joints, depth=depth)
@@ -248,3 +250,24 @@ def test_more_init_candidates_never_start_worse(body_model, m1, small_db, camera
         tracker = Tracker(body_model, m1, small_db, camera, TrackerConfig(init_candidates=n))
         scores[n] = tracker.step(moving_clip.depth[0]).score
     assert scores[4] <= scores[1] + 1e-6, scores
+
+
+def test_a_body_with_its_back_to_the_camera_keeps_its_facing(body_model, m1, small_db, camera):
+    """The moving D2 second turned round (the back to the camera), whose silhouette is that of a
+    frontal body: every frame must face the true way (within 90 degrees) and track as well as the
+    frontal clip does. (The start comes from the turned standing poses or the depth-reflected
+    twins; with ``reflect_init`` off it measured the same, 8.4 mm, so this guards the facing, not
+    the twins alone.)"""
+    import math
+
+    from torchtrack.track.continuity import facing_differs
+
+    back = _clip(body_model, m1, camera, "D2", 1.0, start=1.0, turn=math.pi)
+    tracker = Tracker(body_model, m1, small_db, camera)
+    errors, flips = [], 0
+    for t in range(back.depth.shape[0]):
+        r = tracker.step(back.depth[t])
+        errors.append(_error_mm(r, back.joints[t]))
+        flips += int(facing_differs(r.pose[3:4], back.poses[t, 3:4])[0])
+    # measured 8.2 mm mean, 14.3 max, no flip (the frontal clip: 8.2 mm); the bound is 2x
+    assert flips == 0 and np.mean(errors) < 17.0, (flips, errors)

@@ -13,7 +13,8 @@ What is stored, per stream (the fields of the tracker's ``StreamState``):
 * saved: the camera pose in use and the extrinsics, the world <-> model space map, the
   random generator, the scene gate's planes and camera, the last bounding box, pose,
   previous pose, held result, frame counter, bad-score run, pelvis centre, smoothing
-  filter, baseline calibration flag, score level and frames since the last lookup;
+  filter, baseline calibration flag, score level, frames since the last lookup and the
+  other-facing rival (pose, previous pose, lead, age);
 * not stored: what the inputs re-create (actor, database, body template, rest vertices,
   the camera as given) and the segmented frame (``observation``, rebuilt every frame
   before it is read).
@@ -43,14 +44,15 @@ from .tracker_records import StageTimings, TrackResult
 __all__ = ["STATE_VERSION", "CONSTANT_FIELDS", "SAVED_FIELDS", "TRANSIENT_FIELDS", "restore_tracker_state",
            "tracker_state"]
 
-STATE_VERSION = 1
+STATE_VERSION = 2
 #: Stream fields re-created from the run's inputs when the tracker is built again.
 CONSTANT_FIELDS = ("actor", "database", "template", "rest_vertices", "intrinsics")
 #: Stream fields rebuilt on every frame before they are read.
 TRANSIENT_FIELDS = ("observation",)
 #: Stream fields a checkpoint stores.
 SAVED_FIELDS = ("camera", "space", "generator", "gate", "bbox", "pose", "before", "held", "frame", "bad", "centre",
-                "filter", "calibrated", "score_level", "since_lookup", "camera_pose")
+                "filter", "calibrated", "score_level", "since_lookup", "camera_pose", "rival", "rival_before",
+                "rival_lead", "rival_age")
 _BATCH_ATTRS = {"model", "config", "ids", "vertex_spacing", "streams"}
 _FILTER_ATTRS = ("value", "deriv", "fresh")
 _RECORDS = {"TrackResult": TrackResult, "StageTimings": StageTimings, "CameraPose": CameraPose}

@@ -40,7 +40,7 @@ import torch
 
 from .pose_sources import mirror_poses
 
-__all__ = ["best_other_facing", "depth_reflect", "facing_differs", "flip_penalty", "reflected_twins", "stream_heading",
+__all__ = ["depth_reflect", "facing_differs", "flip_penalty", "reflected_twins", "stream_heading",
            "view_heading", "wrap_angle"]
 
 _YAW = 3  # root_yaw column of a pose (31,)
@@ -83,25 +83,6 @@ def stream_heading(obs) -> torch.Tensor:
     """Heading () radians of the line of sight from an observation's camera to its cloud centroid
     (model space)."""
     return view_heading(obs.camera_position, obs.centroid[None])[0]
-
-
-def best_other_facing(scores: torch.Tensor, stream: torch.Tensor, yaw: torch.Tensor, pick: torch.Tensor,
-                      allowed: torch.Tensor | None = None) -> torch.Tensor:
-    """Index (B,) of the best-scored hypothesis per stream whose root yaw differs from that of the
-    stream's pick by more than pi / 2 (-1: none, or no pick). scores, yaw (H,); stream (H,) long;
-    pick (B,) long indices into the hypotheses (-1: none); ``allowed`` (H,) bool restricts the
-    choice."""
-    out = torch.full_like(pick, -1)
-    for b in range(pick.shape[0]):
-        if int(pick[b]) < 0:
-            continue
-        ok = (stream == b) & facing_differs(yaw, yaw[pick[b]])
-        if allowed is not None:
-            ok &= allowed
-        if bool(ok.any()):
-            hs = ok.nonzero().squeeze(1)
-            out[b] = hs[torch.argmin(scores[hs])]
-    return out
 
 
 def flip_penalty(yaw: torch.Tensor, reference: torch.Tensor, margin: float) -> torch.Tensor:

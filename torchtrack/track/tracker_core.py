@@ -289,20 +289,49 @@ class BatchTracker:
 
     def _local(self, active, obs) -> LocalResult | None:
         """Local optimisation of the tracked streams from a constant-velocity prediction (None:
-        no stream is tracked); its GN state keeps the Jacobians, ready to continue."""
+        no stream is tracked); its GN state keeps the Jacobians, ready to continue. Streams with a
+        rival (``rival_frames``) optimise it in the same batch, and it may replace the track."""
         cfg = self.config
         tracked = [b for b in active if self.streams[b].pose is not None and cfg.mode != "database"]
         if not tracked:
             return None
-        pred = torch.stack([constant_velocity(self.streams[b].pose[None],
-                                              None if self.streams[b].before is None else self.streams[b].before[None],
-                                              cfg.prediction_gain)[0] for b in tracked])
-        tpl = lo.stack_templates([s.template for s in self.streams], tracked)
+        rivals = [b for b in tracked if self.streams[b].rival is not None]
+        rows = tracked + rivals
+        pred = torch.stack([constant_velocity(p[None], None if before is None else before[None], cfg.prediction_gain)[0]
+                            for p, before in [(self.streams[b].pose, self.streams[b].before) for b in tracked]
+                            + [(self.streams[b].rival, self.streams[b].rival_before) for b in rivals]])
+        tpl = lo.stack_templates([s.template for s in self.streams], rows)
         st = lo.gn_start(self.model, tpl, pred, cfg.local)
-        st = lo.gn_iterate(self.model, tpl, st, [obs[b] for b in tracked], cfg.local, cfg.local_iterations,
+        st = lo.gn_iterate(self.model, tpl, st, [obs[b] for b in rows], cfg.local, cfg.local_iterations,
                            keep_jacobian=True)
-        sc = fu.score_hypotheses(st.posed, torch.tensor(tracked), obs, cfg.fusion, self.vertex_spacing).score
-        return LocalResult(tracked, st, sc)
+        sc = fu.score_hypotheses(st.posed, torch.tensor(rows), obs, cfg.fusion, self.vertex_spacing).score
+        keep = list(range(len(tracked)))
+        for j, b in enumerate(rivals):
+            mine, theirs = tracked.index(b), len(tracked) + j
+            if self._rival_step(b, st.poses[theirs], float(sc[mine]), float(sc[theirs])):
+                keep[mine] = theirs
+        if not rivals:
+            return LocalResult(tracked, st, sc)
+        at = torch.tensor(keep)
+        return LocalResult(tracked, st.rows(at), sc[at])
+
+    def _rival_step(self, b: int, pose: torch.Tensor, score: float, rival_score: float) -> bool:
+        """Stream b's rival moved to ``pose`` (31,) this frame; after ``rival_frames`` frames decide.
+        True: the rival won, the track continues from it (its previous pose becomes the track's,
+        so the next prediction carries the rival's velocity)."""
+        s, cfg = self.streams[b], self.config
+        s.rival_lead += score - rival_score
+        s.rival_age += 1
+        s.rival_before, s.rival = s.rival, pose.clone()
+        if s.rival_age < cfg.rival_frames:
+            return False
+        won = s.rival_lead / s.rival_age > cfg.rival_margin
+        if won:
+            s.pose, s.before = s.rival_before, None
+            s.filter.reset()
+            log.debug("stream %d: the other-facing rival won after %d frames", b, s.rival_age)
+        s.drop_rival()
+        return won
 
     def _standing_feet(self, b: int, points: torch.Tensor, obs: lo.Observation) -> torch.Tensor:
         """Effector points (5, 3) with the two feet replaced by those of the standing rest pose
@@ -345,7 +374,9 @@ class BatchTracker:
             cand = [hyps[b]] if b in hyps and hyps[b].shape[0] else []
             if self.streams[b].pose is None and cfg.mode != "database":
                 cand.append(self._standing(b, obs[b]))
-            if cand and self.streams[b].pose is None and cfg.reflect_init:  # front/back: see .continuity
+            fresh_start = self.streams[b].pose is None
+            if cand and ((fresh_start and cfg.reflect_init) or (not fresh_start and cfg.reflect_lookup)):
+                # front/back: see .continuity
                 cand.append(ct.reflected_twins(torch.cat(cand), ct.stream_heading(obs[b]), cfg.reflect_min_turn))
             if cand and cfg.reflect_local and local is not None and b in local.streams:
                 tw = ct.reflected_twins(local.state.poses[local.streams.index(b)][None], ct.stream_heading(obs[b]),
@@ -383,17 +414,18 @@ class BatchTracker:
         is_local = rows >= 0
         pen = self._flip_penalty(q, st)
         pick = fu.select_best(sc + pen, st, is_local, self.num_streams, cfg.fusion.switch_margin)
-        other = (ct.best_other_facing(sc, st, q[:, 3], pick, allowed=~is_local) if cfg.reflect_init else None)
+        fresh = ~is_local
         out = []
         for b in active:
             s = self.streams[b]
             picks = [int(pick[b])]
-            if picks[0] >= 0 and s.pose is None and cfg.init_candidates > 1:
-                picks += fu.best_of_stream(sc, st, b, cfg.init_candidates, allowed=~is_local)
+            if picks[0] >= 0 and s.pose is None:  # (re-)initialisation
+                picks += fu.best_of_stream(sc, st, b, cfg.init_candidates, allowed=fresh)
+                if cfg.reflect_init:  # the best of the other facing too (see .continuity)
+                    away = fresh & ct.facing_differs(q[:, 3], q[picks[0], 3])
+                    picks += fu.best_of_stream(sc, st, b, cfg.init_candidates, allowed=away)
             elif picks[0] >= 0 and is_local[picks[0]] and cfg.fusion.refine_challenger:
-                picks += fu.best_of_stream(sc, st, b, cfg.fusion.challengers, allowed=~is_local)
-            if other is not None and s.pose is None and int(other[b]) >= 0:
-                picks.append(int(other[b]))
+                picks += fu.best_of_stream(sc, st, b, cfg.fusion.challengers, allowed=fresh)
             if b in twins:
                 picks.append(twins[b])
             for i in dict.fromkeys(picks):  # distinct, in order
@@ -457,7 +489,16 @@ class BatchTracker:
         keep = [int(pick[b]) for b in sorted(set(st))]
         kinds = {cands[i].stream: cands[i].kind for i in keep}
         ki = torch.tensor(keep)
-        return Selection([cands[i].stream for i in keep], q[ki], posed.rows(ki), sc[ki], kinds)
+        rivals = {}
+        if cfg.rival_frames > 0:
+            for i in keep:
+                if kinds[cands[i].stream] == "init":
+                    away = torch.tensor(st) == cands[i].stream
+                    away &= ct.facing_differs(q[:, 3], q[i, 3])
+                    best = fu.best_of_stream(sc, torch.tensor(st), cands[i].stream, 1, allowed=away)
+                    if best:
+                        rivals[cands[i].stream] = q[best[0]].clone()
+        return Selection([cands[i].stream for i in keep], q[ki], posed.rows(ki), sc[ki], kinds, rivals)
 
     def _iterate_rows(self, state: lo.GNState, its: list[int], streams: list[int], o: list) -> lo.GNState:
         """Run ``its[i]`` GN iterations on row i of ``state``: all rows together while they last."""
@@ -479,7 +520,7 @@ class BatchTracker:
 
     def _outputs(self, run, obs, final: Selection, clock: StageClock) -> list[TrackResult | None]:
         cfg, B = self.config, self.num_streams
-        done, q_final, posed, scores, kinds = final
+        done, q_final, posed, scores, kinds, _ = final
         row = {b: i for i, b in enumerate(done)}
         rest_pose = named_poses.rest_pose(1, self.model.template.dtype)[0]
         q = torch.stack([q_final[row[b]] if b in row else
@@ -504,13 +545,14 @@ class BatchTracker:
         for i, b in enumerate(run):
             score = float(scores[row[b]]) if b in row else float("nan")
             results[b] = self._result(b, obs[b], smooth[i], joints[i], None if verts is None else verts[i],
-                                      kinds.get(b, "lost"), score, b in row, state_pose=q[i])
+                                      kinds.get(b, "lost"), score, b in row, state_pose=q[i],
+                                      rival=(final.rivals or {}).get(b))
         clock.lap("output")
         timings = clock.timings()
         return [None if r is None else replace(r, timings=timings) for r in results]
 
     def _result(self, b, ob, pose, joints_m, verts_m, source, score, tracked,
-                state_pose: torch.Tensor | None = None) -> TrackResult:
+                state_pose: torch.Tensor | None = None, rival: torch.Tensor | None = None) -> TrackResult:
         """Update stream b's state and build its result from its model-space output pose (31,)
         (smoothed when smoothing is on), joints (J, 3) and vertices (P, 3) or None; the stream
         tracks on from ``state_pose`` (31,), the unfiltered pose (default: ``pose``)."""
@@ -519,6 +561,8 @@ class BatchTracker:
         if tracked:
             tracked_pose = pose if state_pose is None else state_pose
             s.before, s.pose = (s.pose if source == "local" else None), tracked_pose.detach().clone()
+            if source != "local":
+                s.start_rival(rival)  # a fresh start (or a database pose): a rival only after an init
             s.bad = s.bad + 1 if score > cfg.lost_score else 0
             if s.bad == 0:
                 lvl = s.score_level

@@ -48,9 +48,10 @@ class TrackerConfig:
     refine_iterations: int = 1
     database_iterations: int = 3
     init_iterations: int = 6
-    #: on (re-)initialisation the ``init_candidates`` best-scored hypotheses are refined (with
-    #: ``init_iterations``) and the refined scores pick the start (the score before refinement is
-    #: a poor judge of a rough database pose)
+    #: on (re-)initialisation the ``init_candidates`` best-scored hypotheses (with ``reflect_init``
+    #: also the ``init_candidates`` best of the other facing) are refined with ``init_iterations``
+    #: and the refined scores pick the start (the score before refinement is a poor judge of a
+    #: rough database pose)
     init_candidates: int = 1
     #: headings (radians) of the extra standing poses tried on (re-)initialisation, besides facing
     #: the camera
@@ -72,12 +73,24 @@ class TrackerConfig:
     #: as a further candidate on every lookup frame (off: worse on the validation clips)
     reflect_init: bool = True
     reflect_local: bool = False
+    #: while tracking, the database poses of a lookup compete as their twins too (a database pose
+    #: of the wrong facing explains the silhouette as well as its twin; with ``flip_margin`` the
+    #: twin that keeps the tracked facing is preferred)
+    reflect_lookup: bool = False
     #: only twins facing more than this (radians) away from their originals are tried (a body seen
     #: side-on has a same-facing twin with near and far limbs swapped; 0: every twin)
     reflect_min_turn: float = 1.5708
     #: a hypothesis facing more than 90 degrees away from the tracked pose must score better than
     #: the local result by this much more (metres; 0: no facing prior; :func:`.continuity.flip_penalty`)
     flip_margin: float = 0.0
+    #: deferred front/back decision (:mod:`.continuity`): after a (re-)initialisation the best
+    #: refined start of the other facing is tracked alongside as a rival for ``rival_frames``
+    #: frames (local optimisation only); if its mean local score is then lower than the track's
+    #: by more than ``rival_margin`` (metres) the track continues from it (0 frames: off). A
+    #: depth silhouette hardly tells front from back in one frame; knee and elbow bends and the
+    #: feet over several frames do
+    rival_frames: int = 0
+    rival_margin: float = 0.0
     #: the same prior on re-initialisation within ``reinit_memory`` frames of the last tracked frame,
     #: against that frame's facing (a body that left the view briefly rarely comes back turned
     #: round); metres, 0: none
@@ -224,6 +237,8 @@ class Selection(NamedTuple):
     posed: lo.Posed | None
     scores: torch.Tensor | None
     kinds: dict[int, str]
+    #: {stream: pose (31,)} the best refined start of the other facing, for streams that (re-)initialised
+    rivals: dict | None = None
 
 
 @dataclass(frozen=True)
@@ -284,10 +299,21 @@ class StreamState:
     since_lookup: int = 0
     intrinsics: PinholeCamera | None = None  # the camera as given
     camera_pose: CameraPose | None = None  # None until estimated from the depth
+    rival: torch.Tensor | None = None  # (31,) the other-facing start tracked alongside, model space
+    rival_before: torch.Tensor | None = None
+    rival_lead: float = 0.0  # sum over the rival's frames of (track's local score - rival's), metres
+    rival_age: int = 0
 
     def forget_track(self) -> None:
         """No track any more: the next frame with somebody re-initialises."""
         self.pose, self.before, self.bad, self.score_level = None, None, 0, None
+        self.drop_rival()
+
+    def start_rival(self, pose: torch.Tensor | None) -> None:
+        self.rival, self.rival_before, self.rival_lead, self.rival_age = pose, None, 0.0, 0
+
+    def drop_rival(self) -> None:
+        self.start_rival(None)
 
     def set_camera_pose(self, pose: CameraPose) -> None:
         """A new camera pose, so a new world frame: everything that lives in the old one goes."""
@@ -304,5 +330,6 @@ class StreamState:
     def retrack_frame(self) -> None:
         """Undo the last frame's result so that the same frame is tracked again from scratch."""
         self.pose, self.before, self.held, self.bad = None, None, None, 0
+        self.drop_rival()
         self.frame -= 1
         self.filter.reset()
