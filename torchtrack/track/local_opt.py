@@ -257,16 +257,23 @@ def _mesh_to_cloud(v: torch.Tensor, vis: torch.Tensor, obs: Observation, cfg: Lo
 def nearest_rows(x: torch.Tensor, y: torch.Tensor, allowed: torch.Tensor | None = None) -> torch.Tensor:
     """Index (B, N) of the nearest of points y (B, M, 3) to each of x (B, N, 3), among ``allowed``
     (B, M) bool (rows without any allowed point get index 0). One small host k-d tree per batch
-    row (faster than a dense distance matrix at these sizes, about 2.5x on this CPU)."""
-    out = torch.zeros(x.shape[:2], dtype=torch.long)
-    xs, ys = x.detach().cpu().double().numpy(), y.detach().cpu().double().numpy()
+    row (faster than a dense distance matrix at these sizes, about 2.5x on this CPU); the
+    bookkeeping is numpy (no torch op per row)."""
+    xs, ys = _host64(x), _host64(y)
+    al = None if allowed is None else allowed.detach().cpu().numpy()
+    out = np.zeros(x.shape[:2], dtype=np.int64)
     for b in range(x.shape[0]):
-        ids = torch.arange(y.shape[1]) if allowed is None else allowed[b].nonzero().squeeze(1).cpu()
-        if ids.numel() == 0:
+        ids = None if al is None else np.flatnonzero(al[b])
+        if ids is not None and ids.size == 0:
             continue
-        _, j = cKDTree(ys[b, ids.numpy()], balanced_tree=False, compact_nodes=False).query(xs[b])
-        out[b] = ids[torch.as_tensor(j, dtype=torch.long)]
-    return out.to(x.device)
+        _, j = cKDTree(ys[b] if ids is None else ys[b, ids], balanced_tree=False, compact_nodes=False).query(xs[b])
+        out[b] = j if ids is None else ids[j]
+    return torch.from_numpy(out).to(x.device)
+
+
+def _host64(x: torch.Tensor) -> np.ndarray:
+    """x as a float64 host array (what the k-d trees take; float32 -> float64 is exact)."""
+    return x.detach().cpu().numpy().astype(np.float64)
 
 
 def make_pairs(posed: Posed, observations: Sequence[Observation], cfg: LocalOptConfig) -> PairBatch:
@@ -315,8 +322,8 @@ def gather_rows(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     """x (B, M, ...) gathered at index (B, n) -> (B, n, ...) (one ``index_select`` on the flattened
     batch: cheaper than advanced indexing)."""
     B, M = x.shape[:2]
-    if B == 1:
-        return x[0].index_select(0, index[0])[None]
+    if B == 1:  # one op on dim 1 (cheaper than select, index_select on dim 0, unsqueeze)
+        return x.index_select(1, index.view(-1))
     flat = (index + M * torch.arange(B, device=index.device)[:, None]).reshape(-1)
     return x.reshape(B * M, *x.shape[2:]).index_select(0, flat).reshape(*index.shape, *x.shape[2:])
 
