@@ -285,6 +285,11 @@ def compose_to_root(T: torch.Tensor, jumps: list[torch.Tensor]) -> torch.Tensor:
     T_r = T_root @ ... @ T_parent @ T_r for every r (products associate differently from a
     sequential pass, so results agree to rounding)."""
     B, N = T.shape[:2]
+    if B == 1:  # one body: two ops a round
+        T = T.reshape(N, 4, 4)
+        for a in jumps:
+            T = torch.bmm(T.index_select(0, a), T)
+        return T.view(1, N, 4, 4)
     T = T.reshape(B, N, 16)
     for a in jumps:  # bmm on flat (B N, 4, 4) views: fewer ops than a broadcasting matmul
         T = torch.bmm(T.index_select(1, a).view(-1, 4, 4), T.view(-1, 4, 4)).view(B, N, 16)
@@ -312,7 +317,8 @@ def skin_features(wT: torch.Tensor, points: torch.Tensor, last: float | None) ->
     so that the broadcast product runs over long rows (a vertex-major (V, R, 4) one is 4x slower)."""
     pts = points.transpose(1, 2)
     pts = pts.contiguous() if last is None else torch.nn.functional.pad(pts, (0, 0, 0, 1), value=last)
-    return (wT[None, :, None] * pts[:, None]).view(pts.shape[0], -1, wT.shape[1])
+    R, V = wT.shape
+    return (wT.view(1, R, 1, V) * pts.unsqueeze(1)).view(pts.shape[0], -1, V)
 
 
 def times_features(M: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
