@@ -55,8 +55,16 @@ from ..fit.correspondences import CloudIndex, DepthRange, in_view
 from ..sensor.camera import PinholeCamera, Projection
 from ..sensor.segment import SegmentConfig, segment_foreground
 from .geodesic import geodesic_extrema, label_extrema
-from .local_opt import Posed, gather_rows, nearest_rows
-from .observation import Observation, SpaceMap, point_spacing, visible_mask
+from .local_opt import Posed, gather_rows, host_float64, nearest_rows_host
+from .observation import (
+    Observation,
+    SpaceMap,
+    facing_mask,
+    in_view_fast,
+    pixel_index,
+    point_spacing,
+    visible_mask,
+)
 
 log = logging.getLogger(__name__)
 
@@ -154,18 +162,20 @@ def free_space_violation(vertices: torch.Tensor, obs: Observation, cfg: FusionCo
     return torch.where(inside, torch.where(seen > 0, front, off), torch.zeros_like(off)).clamp(max=cfg.cap)
 
 
-def _cloud_samples(observations: Sequence[Observation], n: int, dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
-    """A deterministic spread sample (B, n, 3) of every stream's cloud, and its validity (B, n)."""
-    out = torch.zeros(len(observations), n, 3, dtype=dtype, device=device)
-    valid = torch.zeros(len(observations), n, dtype=torch.bool, device=device)
-    for b, obs in enumerate(observations):
+def _cloud_sample(obs: Observation, n: int, dtype, device) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+    """One stream's spread sample (n, 3) of its cloud (zero rows past its size), its validity (n,)
+    and the sample as a float64 host array (n, 3); made once per observation."""
+    def make():
+        out = torch.zeros(n, 3, dtype=dtype, device=device)
+        valid = torch.zeros(n, dtype=torch.bool, device=device)
         N = obs.points.shape[0]
-        if N == 0:
-            continue
-        idx = torch.linspace(0, N - 1, min(n, N)).round().long()  # cloud points are in pixel order
-        out[b, :idx.numel()] = obs.points[idx].to(out)
-        valid[b, :idx.numel()] = True
-    return out, valid
+        if N:
+            idx = torch.linspace(0, N - 1, min(n, N)).round().long()  # cloud points are in pixel order
+            out[:idx.numel()] = obs.points[idx].to(out)
+            valid[:idx.numel()] = True
+        return out, valid, host_float64(out)
+
+    return obs.cached(("cloud_sample", n, dtype, device), make)
 
 
 def _pair_distance(x: torch.Tensor, y: torch.Tensor, normal: torch.Tensor, radius: float) -> torch.Tensor:
@@ -174,43 +184,98 @@ def _pair_distance(x: torch.Tensor, y: torch.Tensor, normal: torch.Tensor, radiu
     return torch.maximum((diff * normal).sum(-1).abs(), torch.linalg.vector_norm(diff, dim=-1) - radius)
 
 
+def _groups(stream: torch.Tensor, observations: Sequence[Observation]) -> list[tuple[Observation, list[int]]]:
+    """The hypotheses (rows) of each distinct observation (by identity; several streams or
+    candidates may share one), in order of first appearance."""
+    groups: dict[int, tuple[Observation, list[int]]] = {}
+    for h, b in enumerate(stream.tolist()):
+        obs = observations[b]
+        groups.setdefault(id(obs), (obs, []))[1].append(h)
+    return list(groups.values())
+
+
 def score_hypotheses(posed: Posed, stream: torch.Tensor, observations: Sequence[Observation],
                      cfg: FusionConfig = FusionConfig(), vertex_spacing: float = 0.0) -> Scores:
     """Scores (H,) of hypotheses posed on tracking vertices (H, M', 3) (the first cfg.num_vertices
     used), hypothesis h belonging to stream ``stream[h]`` (H,) long of ``observations``;
     ``vertex_spacing`` metres is the typical distance between those vertices (see the module
-    docstring; 0 gives plain nearest-point distances)."""
+    docstring; 0 gives plain nearest-point distances).
+
+    Hypotheses that share an observation are scored together (one projection, one k-d query);
+    each per-hypothesis sum runs over its own points in the same order as alone."""
     v = posed.vertices[:, :cfg.num_vertices]
     nrm = posed.normals[:, :cfg.num_vertices]
-    samples, valid = _cloud_samples(observations, cfg.num_cloud, v.dtype, v.device)
-    s = samples[stream]  # (H, Ns, 3)
-    ok = valid[stream]
-    j = nearest_rows(s, v)  # (H, Ns) nearest vertex
+    H = v.shape[0]
+    groups = _groups(stream, observations)
+    rows = [None] * H
+    for obs, hs in groups:
+        for h in hs:
+            rows[h] = _cloud_sample(obs, cfg.num_cloud, v.dtype, v.device)
+    v_host = host_float64(v)
+    if H:
+        s, ok = torch.stack([r[0] for r in rows]), torch.stack([r[1] for r in rows])  # (H, Ns, 3), (H, Ns)
+        j = nearest_rows_host(np.stack([r[2] for r in rows]), v_host, None).to(v.device)  # (H, Ns) nearest vertex
+    else:
+        s, ok = v.new_zeros(0, cfg.num_cloud, 3), torch.zeros(0, cfg.num_cloud, dtype=torch.bool, device=v.device)
+        j = torch.zeros(0, cfg.num_cloud, dtype=torch.long, device=v.device)
     d_c = _pair_distance(s, gather_rows(v, j), gather_rows(nrm, j), 0.5 * vertex_spacing).clamp(max=cfg.cap)
     c2m = (d_c * ok).sum(1) / ok.sum(1).clamp_min(1)
     m2c = torch.full_like(c2m, cfg.cap)
     free = torch.zeros_like(c2m)
-    count = torch.zeros(v.shape[0], dtype=torch.long, device=v.device)
-    for b, obs in enumerate(observations):
-        hs = (stream == b).nonzero().squeeze(1)
-        if hs.numel() == 0 or len(obs.index) == 0:
+    count = torch.zeros(H, dtype=torch.long, device=v.device)
+    for obs, hs in groups:
+        if len(obs.index) == 0:
             continue
-        vh, nh = v[hs], nrm[hs]
-        proj = obs.project(vh)
-        if cfg.free_space_weight > 0:
-            facing = ((vh - obs.camera_position.to(v)) * nh).sum(-1) < 0
-            fs = free_space_violation(vh, obs, cfg, proj)
-            free[hs] = (fs * facing).sum(1) / facing.sum(1).clamp_min(1)
-        vis = visible_mask(vh, nh, obs, cfg.occlusion_tol, proj=proj)
-        pv, pn = vh[vis], nh[vis]
-        _, i = obs.index.nearest(pv)
-        d = _pair_distance(pv, obs.points[i].to(pv), pn, 0.5 * obs.spacing).clamp(max=cfg.cap)
-        per = torch.zeros(hs.numel(), dtype=v.dtype, device=v.device)
-        per.index_add_(0, vis.nonzero()[:, 0], d)
-        n = vis.sum(1)
-        m2c[hs] = torch.where(n > 0, per / n.clamp_min(1), torch.full_like(per, cfg.cap))
-        count[hs] = n
+        every = len(hs) == H  # all rows, in order (the hypotheses are listed by stream)
+        at = None if every else torch.tensor(hs, device=v.device)
+        m, f, n = _model_to_cloud(v if every else v[at], nrm if every else nrm[at],
+                                  v_host if every else v_host[hs], obs, cfg)
+        if every:
+            m2c, count = m, n
+            free = free if f is None else f
+        else:
+            m2c[at], count[at] = m, n
+            if f is not None:
+                free[at] = f
     return Scores(c2m + m2c + cfg.free_space_weight * free, c2m, m2c, count, free)
+
+
+def _model_to_cloud(vh: torch.Tensor, nh: torch.Tensor, host: np.ndarray, obs: Observation, cfg: FusionConfig):
+    """The model -> cloud term (G,), the free-space term (G,) (None when off) and the visible
+    counts (G,) long of G hypotheses vh, nh (G, M, 3) (host: vh as float64) of one observation."""
+    proj = obs.project(vh)
+    pix = pixel_index(proj, obs)
+    inside = in_view_fast(proj, obs)
+    facing = facing_mask(vh, nh, obs)
+    seen = obs.depth.to(vh).take(pix)
+    observed = seen > 0
+    free = None
+    if cfg.free_space_weight > 0:
+        fs = _free_space(proj, pix, inside, seen, observed, obs, cfg)
+        free = (fs * facing).sum(1) / facing.sum(1).clamp_min(1)
+    vis = facing & inside & ~(observed & (seen < proj.depth - cfg.occlusion_tol))  # visible_mask
+    pv, pn = vh[vis], nh[vis]
+    vis_host = vis.cpu().numpy()
+    _, i = obs.index.tree.query(host[vis_host])
+    target = obs.points.index_select(0, torch.from_numpy(i).to(obs.points.device)).to(pv)
+    d = _pair_distance(pv, target, pn, 0.5 * obs.spacing).clamp(max=cfg.cap)
+    per = torch.zeros(vh.shape[0], dtype=vh.dtype, device=vh.device)
+    per.index_add_(0, torch.from_numpy(np.nonzero(vis_host)[0]).to(vh.device), d)
+    n = vis.sum(1)
+    return torch.where(n > 0, per / n.clamp_min(1), torch.full_like(per, cfg.cap)), free, n
+
+
+def _free_space(proj: Projection, pix: torch.Tensor, inside: torch.Tensor, seen: torch.Tensor, observed: torch.Tensor,
+                obs: Observation, cfg: FusionConfig) -> torch.Tensor:
+    """:func:`free_space_violation` from the projection's pixel index, in-view mask and segmented
+    depth there (what :func:`_model_to_cloud` has anyway)."""
+    z = proj.depth
+    off = (obs.background_map().to(z).take(pix) - cfg.free_space_margin_px).clamp_min(0) * z / obs.camera.fx
+    if obs.raw_depth is not None:  # over a removed surface (floor, wall) the point may touch it: no evidence
+        raw = obs.raw_depth.to(z).take(pix)
+        off = off.masked_fill((raw > 0) & (z >= raw - cfg.occlusion_tol), 0.0)
+    front = (seen - z - cfg.occlusion_tol).clamp_min(0)
+    return torch.where(observed, front, off).masked_fill(~inside, 0.0).clamp(max=cfg.cap)
 
 
 def replace_at_cloud(poses: torch.Tensor, posed: Posed, stream: torch.Tensor, observations: Sequence[Observation],

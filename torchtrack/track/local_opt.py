@@ -55,10 +55,10 @@ from scipy.spatial import cKDTree
 
 from ..body import kinematics as kin
 from ..body import skeleton as sk
-from ..fit.correspondences import in_view
 from ..fit.energy import TAU, robust_cost, robust_weights
 from .free_space import FreeSpaceConfig, free_space_energy, free_space_pairs, free_space_system
-from .observation import Observation, SpaceMap, hidden_mask, in_view_mask, point_spacing, visible_mask
+from .observation import (Observation, SpaceMap, facing_mask, hidden_mask, in_view_fast, in_view_mask, point_spacing,
+                          visible_mask)
 
 __all__ = [
     "BodyTemplate",
@@ -76,10 +76,12 @@ __all__ = [
     "gauss_newton",
     "gn_iterate",
     "gn_start",
+    "host_float64",
     "in_view_mask",
     "make_pairs",
     "merge_states",
     "nearest_rows",
+    "nearest_rows_host",
     "normal_equations_batched",
     "pair_energy",
     "point_spacing",
@@ -232,26 +234,24 @@ class PairBatch(NamedTuple):
     weight: torch.Tensor
 
 
-def _sample(count: int, n: int, gen: torch.Generator) -> torch.Tensor:
+def _sample(count: int, n: int, gen: torch.Generator) -> np.ndarray:
+    """``n`` distinct indices below ``count`` drawn from ``gen`` (all of them, in order, if
+    ``count <= n``; then no random number is drawn)."""
     if count <= n:
-        return torch.arange(count)
-    return torch.randperm(count, generator=gen)[:n]
+        return np.arange(count)
+    return torch.randperm(count, generator=gen)[:n].numpy()
 
 
-def _mesh_to_cloud(v: torch.Tensor, vis: torch.Tensor, obs: Observation, cfg: LocalOptConfig):
-    """num_mesh visible vertices of one stream with their nearest cloud points:
-    (vertex (n_m,), target (n_m, 3), distance (n_m,), valid (n_m,) bool), padded."""
-    n_m = cfg.num_mesh
-    vertex = torch.zeros(n_m, dtype=torch.long)
-    target = torch.zeros(n_m, 3, dtype=v.dtype)
-    dist = torch.full((n_m,), float("inf"), dtype=v.dtype)
-    vis_ids = vis.nonzero().squeeze(1).cpu()
-    if vis_ids.numel() and len(obs.index):
-        vm = vis_ids[_sample(vis_ids.numel(), n_m, obs.generator)]
-        d_m, i_m = obs.index.nearest(v[vm].cpu())
-        m = vm.numel()
-        vertex[:m], target[:m], dist[:m] = vm, obs.points[i_m].cpu().to(v.dtype), d_m.to(v.dtype)
-    return vertex, target, dist
+def _mesh_to_cloud(v: np.ndarray, vis: np.ndarray, obs: Observation, cfg: LocalOptConfig, vertex, target, dist):
+    """num_mesh visible vertices of one stream with their nearest cloud points, written into its
+    rows vertex (n_m,) long, target (n_m, 3), distance (n_m,) (host arrays, padded by the caller):
+    v (M, 3) float64 and vis (M,) bool host arrays."""
+    vis_ids = np.flatnonzero(vis)
+    if vis_ids.size and len(obs.index):
+        vm = vis_ids[_sample(vis_ids.size, cfg.num_mesh, obs.generator)]
+        d_m, i_m = obs.index.tree.query(v[vm])
+        m = vm.size
+        vertex[:m], target[:m], dist[:m] = vm, obs.host_points()[i_m], d_m
 
 
 def nearest_rows(x: torch.Tensor, y: torch.Tensor, allowed: torch.Tensor | None = None) -> torch.Tensor:
@@ -259,21 +259,27 @@ def nearest_rows(x: torch.Tensor, y: torch.Tensor, allowed: torch.Tensor | None 
     (B, M) bool (rows without any allowed point get index 0). One small host k-d tree per batch
     row (faster than a dense distance matrix at these sizes, about 2.5x on this CPU); the
     bookkeeping is numpy (no torch op per row)."""
-    xs, ys = _host64(x), _host64(y)
-    al = None if allowed is None else allowed.detach().cpu().numpy()
-    out = np.zeros(x.shape[:2], dtype=np.int64)
-    for b in range(x.shape[0]):
-        ids = None if al is None else np.flatnonzero(al[b])
+    mask = None if allowed is None else allowed.detach().cpu().numpy()
+    return nearest_rows_host(host_float64(x), host_float64(y), mask).to(x.device)
+
+
+def nearest_rows_host(xs: np.ndarray, ys: np.ndarray, allowed: np.ndarray | None) -> torch.Tensor:
+    """:func:`nearest_rows` of host arrays xs (B, N, 3), ys (B, M, 3) float64, allowed (B, M) bool or
+    None; a host tensor (B, N) long."""
+    out = np.zeros(xs.shape[:2], dtype=np.int64)
+    for b in range(xs.shape[0]):
+        ids = None if allowed is None else np.flatnonzero(allowed[b])
         if ids is not None and ids.size == 0:
             continue
         _, j = cKDTree(ys[b] if ids is None else ys[b, ids], balanced_tree=False, compact_nodes=False).query(xs[b])
         out[b] = j if ids is None else ids[j]
-    return torch.from_numpy(out).to(x.device)
+    return torch.from_numpy(out)
 
 
-def _host64(x: torch.Tensor) -> np.ndarray:
+def host_float64(x: torch.Tensor) -> np.ndarray:
     """x as a float64 host array (what the k-d trees take; float32 -> float64 is exact)."""
-    return x.detach().cpu().numpy().astype(np.float64)
+    x = x.detach() if x.requires_grad else x
+    return (x if x.device.type == "cpu" else x.cpu()).numpy().astype(np.float64)
 
 
 def make_pairs(posed: Posed, observations: Sequence[Observation], cfg: LocalOptConfig) -> PairBatch:
@@ -287,15 +293,21 @@ def make_pairs(posed: Posed, observations: Sequence[Observation], cfg: LocalOptC
     B, n_c = v.shape[0], cfg.num_cloud
     vis, observed, cand = zip(*(_stream_masks(v[b], posed.normals[b], o, cfg) for b, o in enumerate(observations)))
     vis, cand = torch.stack(vis), torch.stack(cand)
-    mesh = [_mesh_to_cloud(v[b], vis[b] & observed[b], o, cfg) for b, o in enumerate(observations)]
-    vm, tm, dm = (torch.stack(t).to(dev) for t in zip(*mesh))
-    pts = torch.zeros(B, n_c, 3, dtype=dt, device=dev)
-    have = torch.zeros(B, n_c, dtype=torch.bool, device=dev)
+    v_host, use = host_float64(v), (vis & torch.stack(observed)).cpu().numpy()
+    npdt = torch.empty((), dtype=dt).numpy().dtype
+    vm = np.zeros((B, cfg.num_mesh), dtype=np.int64)
+    tm = np.zeros((B, cfg.num_mesh, 3), dtype=npdt)
+    dm = np.full((B, cfg.num_mesh), np.inf, dtype=npdt)  # the k-d distances rounded to dt
     for b, o in enumerate(observations):
+        _mesh_to_cloud(v_host[b], use[b], o, cfg, vm[b], tm[b], dm[b])
+    pts = np.zeros((B, n_c, 3), dtype=npdt)
+    have = np.zeros((B, n_c), dtype=bool)
+    for b, o in enumerate(observations):  # after every stream's mesh sample (streams may share a generator)
         ci = _sample(len(o.index), n_c, o.generator)
-        pts[b, :ci.numel()] = o.points[ci].to(pts)
-        have[b, :ci.numel()] = True
-    vc = nearest_rows(pts, v, cand)  # (B, n_c)
+        pts[b, :ci.size] = o.host_points()[ci]
+        have[b, :ci.size] = True
+    vc = _from_host(nearest_rows_host(pts.astype(np.float64), v_host, cand.cpu().numpy()), dev)  # (B, n_c)
+    vm, tm, dm, pts, have = (_from_host(x, dev) for x in (vm, tm, dm, pts, have))
     dc = torch.linalg.vector_norm(pts - gather_rows(v, vc), dim=-1)
     dc = torch.where(have & cand.any(1, keepdim=True), dc, torch.full_like(dc, float("inf")))
     ok_m, ok_c = dm <= cfg.max_distance, dc <= cfg.max_distance
@@ -305,16 +317,21 @@ def make_pairs(posed: Posed, observations: Sequence[Observation], cfg: LocalOptC
     return PairBatch(torch.cat([vm, vc], 1), torch.cat([tm, pts], 1), dist > cfg.tau, torch.cat([w_m, w_c], 1))
 
 
+def _from_host(x, device: torch.device) -> torch.Tensor:
+    """A host array or tensor on ``device`` (no op when that is the host)."""
+    x = torch.from_numpy(x) if isinstance(x, np.ndarray) else x
+    return x if device.type == "cpu" else x.to(device)
+
+
 def _stream_masks(v: torch.Tensor, normals: torch.Tensor, obs: Observation, cfg: LocalOptConfig):
     """One stream's tracking vertices v (M, 3), normals (M, 3) from one projection: visible (M,)
     bool (:func:`visible_mask`), observed (M,) bool (inside the margins, :func:`in_view_mask`)
     and the cloud -> mesh candidates (M,) bool (the visible ones, or with ``cloud_to_hidden``
     those visible but for the occlusion test)."""
     proj = obs.project(v)
-    seen = visible_mask(v, normals, obs, cfg.occlusion_tol, occlusion=False, proj=proj)
+    seen = facing_mask(v, normals, obs) & in_view_fast(proj, obs)
     vis = seen & ~hidden_mask(proj, obs, cfg.occlusion_tol)
-    observed = in_view(proj, obs.camera, border_px=cfg.border_margin_px, depth_range=obs.depth_range,
-                       range_margin=cfg.range_margin)
+    observed = in_view_fast(proj, obs, cfg.border_margin_px, cfg.range_margin)
     return vis, observed, seen if cfg.cloud_to_hidden else vis
 
 

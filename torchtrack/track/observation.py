@@ -16,6 +16,7 @@ with margins (image borders and range limits are unobserved, not empty).
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -26,7 +27,8 @@ from ..fit.correspondences import CloudIndex, DepthRange, in_view
 from ..sensor.camera import PinholeCamera, Projection
 from .free_space import silhouette_distance
 
-__all__ = ["Observation", "SpaceMap", "hidden_mask", "in_view_mask", "point_spacing", "visible_mask"]
+__all__ = ["Observation", "SpaceMap", "facing_mask", "hidden_mask", "in_view_fast", "in_view_mask", "pixel_index",
+           "point_spacing", "visible_mask"]
 
 
 class SpaceMap(NamedTuple):
@@ -85,6 +87,19 @@ class Observation:
     background_px: torch.Tensor | None = None
     #: cached model -> camera affine maps {(dtype, device): (A (3, 3), b (3,), f (2,), c (2,))}
     _projector: dict = field(default_factory=dict, repr=False, compare=False)
+    #: other per-frame constants made on first use (view bounds, host copies, cloud samples)
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def cached(self, key, make):
+        """``make()``, made once per observation for ``key``."""
+        out = self._cache.get(key)
+        if out is None:
+            out = self._cache[key] = make()
+        return out
+
+    def host_points(self) -> np.ndarray:
+        """points (N, 3) as a host array in their dtype (a view, made once)."""
+        return self.cached("host_points", lambda: self.points.detach().cpu().numpy())
 
     def background_distance(self, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
         """Pixels (...) float32 from pixels (rows, cols) (...) long to the nearest person pixel
@@ -145,17 +160,72 @@ def visible_mask(vertices: torch.Tensor, normals: torch.Tensor, obs: Observation
     so it must not be pulled into view) and not hidden behind the observed surface by more
     than ``tol`` (vertices, normals (..., M, 3) model space). ``occlusion=False`` skips the
     hidden test; ``proj``: ``obs.project(vertices)`` when the caller has it."""
-    facing = ((vertices - obs.camera_position.to(vertices)) * normals).sum(-1) < 0
+    facing = facing_mask(vertices, normals, obs)
     proj = obs.project(vertices) if proj is None else proj
-    inside = in_view(proj, obs.camera, depth_range=obs.depth_range)
+    inside = in_view_fast(proj, obs)
     if not occlusion:
         return facing & inside
     return facing & inside & ~hidden_mask(proj, obs, tol)
 
 
-def hidden_mask(proj: Projection, obs: Observation, tol: float) -> torch.Tensor:
-    """Projected points (...) bool behind the observed (segmented) surface by more than ``tol``."""
-    H, W = obs.depth.shape
-    uv = proj.pixels.round().long()
-    seen = obs.depth.to(proj.depth)[uv[..., 1].clamp(0, H - 1), uv[..., 0].clamp(0, W - 1)]
+def hidden_mask(proj: Projection, obs: Observation, tol: float, pixels: torch.Tensor | None = None) -> torch.Tensor:
+    """Projected points (...) bool behind the observed (segmented) surface by more than ``tol``;
+    ``pixels``: ``pixel_index(proj, obs)`` when the caller has it."""
+    seen = obs.depth.to(proj.depth).take(pixel_index(proj, obs) if pixels is None else pixels)
     return (seen > 0) & (seen < proj.depth - tol)
+
+
+def facing_mask(vertices: torch.Tensor, normals: torch.Tensor, obs: Observation) -> torch.Tensor:
+    """Vertices (..., M) bool whose normals (..., M, 3) face the stream's camera (model space)."""
+    return ((vertices - obs.camera_position.to(vertices)) * normals).sum(-1) < 0
+
+
+def pixel_index(proj: Projection, obs: Observation) -> torch.Tensor:
+    """Row-major index (...) long into the stream's (H, W) images of the pixel nearest each
+    projection (rounded, clamped into the image): ``image.take(index)`` is
+    ``image[v.clamp(0, H - 1), u.clamp(0, W - 1)]``."""
+    uv = proj.pixels.round().long()
+    H, W = obs.depth.shape
+    lo, hi, stride = _pixel_consts(H, W, uv.device)
+    return (torch.clamp(uv, lo, hi) * stride).sum(-1)
+
+
+@functools.lru_cache(maxsize=16)
+def _pixel_consts(H: int, W: int, device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Clamp bounds and strides of :func:`pixel_index` (outside inference mode, so that any caller
+    may use them; read only)."""
+    with torch.inference_mode(False):
+        return (torch.zeros(2, dtype=torch.long, device=device), torch.tensor([W - 1, H - 1], device=device),
+                torch.tensor([1, W], device=device))
+
+
+def in_view_fast(proj: Projection, obs: Observation, border_px: float = 0.0, range_margin: float = 0.0) -> torch.Tensor:
+    """``in_view(proj, obs.camera, border_px=..., depth_range=obs.depth_range, range_margin=...)`` in
+    a few ops: the pixel and depth tests as one comparison of (u, v, z) (..., 3) with bounds made
+    once per camera. Each bound is the one :func:`in_view` compares with, in the projection's
+    dtype (torch casts a Python scalar to it): ``z > 0 and z >= near`` is
+    ``z >= max(near, the least positive value)`` and ``z <= far`` is ``z < nextafter(far, inf)``,
+    exactly."""
+    rng = obs.depth_range
+    if rng is None or not (math.isfinite(rng.near) and math.isfinite(rng.far)):
+        return in_view(proj, obs.camera, border_px=border_px, depth_range=rng, range_margin=range_margin)
+    z = proj.depth
+    cam = obs.camera
+    lo, hi = _view_bounds(cam.width, cam.height, float(rng.near), float(rng.far), float(border_px),
+                          float(range_margin), z.dtype, z.device)
+    box = torch.cat([proj.pixels, z[..., None]], -1)
+    return ((box >= lo) & (box < hi)).all(-1)
+
+
+@functools.lru_cache(maxsize=64)
+def _view_bounds(width: int, height: int, near: float, far: float, border_px: float, range_margin: float,
+                 dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bounds (3,), (3,) of :func:`in_view_fast`: lo <= (u, v, z) < hi (read only)."""
+    b = border_px - 0.5
+    with torch.inference_mode(False):
+        lo = torch.tensor([b, b, near + range_margin], dtype=dtype, device=device)
+        hi = torch.tensor([width - 1 - b, height - 1 - b, far - range_margin], dtype=dtype, device=device)
+        inf = torch.tensor(math.inf, dtype=dtype, device=device)
+        lo[2] = torch.maximum(lo[2], torch.nextafter(torch.zeros_like(inf), inf))
+        hi[2] = torch.nextafter(hi[2], inf)
+    return lo, hi
