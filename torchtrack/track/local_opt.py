@@ -372,16 +372,16 @@ def normal_equations_batched(posed: Posed, pairs: PairBatch, cfg: LocalOptConfig
     plane = (diff * nrm).sum(-1)
     dist = torch.where(pairs.point, torch.linalg.vector_norm(diff, dim=-1), plane.abs())
     J = gather_rows(posed.jacobian, pairs.vertex)  # (B, n, 3, 31)
-    nJ = torch.einsum("bnc,bncd->bnd", nrm, J)  # plane rows
+    nJ = (nrm.unsqueeze(-1) * J).sum(2)  # plane rows (B, n, 31); the 3-term sum in order, as a product would
     w = pairs.weight * robust_weights(dist, cfg.robust, cfg.delta)
-    w_pt = (w * pairs.point).repeat_interleave(3, dim=1)  # (B, 3n)
     w_pl = w * ~pairs.point
     B, n = w.shape
-    Jf = J.reshape(B, n * 3, -1)
-    Jw = Jf * w_pt[..., None]
-    nJw = nJ * w_pl[..., None]
-    H = Jw.transpose(1, 2) @ Jf + nJw.transpose(1, 2) @ nJ
-    g = (Jw.transpose(1, 2) @ diff.reshape(B, n * 3, 1))[..., 0] + (nJw.transpose(1, 2) @ plane[..., None])[..., 0]
+    Jf = J.view(B, n * 3, -1)
+    Jw = (J * (w * pairs.point).view(B, n, 1, 1)).view(B, n * 3, -1)  # point rows, each weighted 3 times
+    nJw = nJ * w_pl.unsqueeze(-1)
+    JwT, nJwT = Jw.transpose(1, 2), nJw.transpose(1, 2)
+    H = torch.bmm(JwT, Jf) + torch.bmm(nJwT, nJ)
+    g = torch.bmm(JwT, diff.view(B, n * 3, 1)).view(B, -1) + torch.bmm(nJwT, plane.unsqueeze(-1)).view(B, -1)
     energy = (pairs.weight * robust_cost(dist, cfg.robust, cfg.delta)).sum(1)
     return H, g, energy
 
@@ -536,7 +536,13 @@ def gauss_newton(model, templates: BodyTemplate | Sequence[BodyTemplate], poses:
 
 
 def _select_posed(acc: torch.Tensor, a: Posed, b: Posed, keep_jacobian: bool) -> Posed:
-    pick = lambda x, y: torch.where(acc.reshape(-1, *([1] * (x.ndim - 1))), x, y)
+    flags = {}  # acc (B,) shaped (B, 1, ...) once per rank
+
+    def pick(x, y):
+        if x.ndim not in flags:
+            flags[x.ndim] = acc.view(-1, *([1] * (x.ndim - 1)))
+        return torch.where(flags[x.ndim], x, y)
+
     jac = pick(a.jacobian, b.jacobian) if keep_jacobian and a.jacobian is not None else None
     return Posed(pick(a.vertices, b.vertices), pick(a.normals, b.normals), pick(a.joints, b.joints),
                  pick(a.transforms, b.transforms), jac)
