@@ -129,9 +129,9 @@ class Observation:
             maps = tuple(x.to(device=vertices.device, dtype=vertices.dtype) for x in (A.T.contiguous(), b, f, c))
             self._projector[key] = maps
         At, b, f, c = maps
-        pc = vertices @ At + b
+        pc = torch.mm(vertices.reshape(-1, 3), At).view(*vertices.shape[:-1], 3) + b  # what ``@`` folds to
         z = pc[..., 2]
-        return Projection(pc[..., :2] / z[..., None] * f + c, z)
+        return Projection(pc[..., :2] / z.unsqueeze(-1) * f + c, z)
 
 
 def point_spacing(points: torch.Tensor, index: CloudIndex | None = None, sample: int = 64) -> float:
