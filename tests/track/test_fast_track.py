@@ -140,7 +140,7 @@ def test_score_hypotheses_equals_reference(scene, weight):
     posed = lo.pose_body(scene.model, scene.tpl, scene.hyp, vertex_slice=cfg.num_vertices)
     spacing = lo.point_spacing(scene.model.template[scene.ids[:cfg.num_vertices]])
     H = scene.hyp.shape[0]
-    empty = dataclasses.replace(a, points=a.points[:0], index=CloudIndex(a.points[:0]), _cache={})
+    empty = dataclasses.replace(a, points=a.points[:0], index=CloudIndex(a.points[:0]))
     cases = [
         (torch.zeros(H, dtype=torch.long), [a]),  # one stream: every row in one group
         (torch.tensor([0, 1, 0, 0, 1, 1, 0]), [a, b]),  # two streams, interleaved
@@ -148,6 +148,8 @@ def test_score_hypotheses_equals_reference(scene, weight):
         (torch.tensor([0, 1, 1, 0, 2, 2, 0]), [b, empty, a]),  # a stream with no points
         (torch.tensor([0, 0, 0, 0, 0, 0, 0]), [b, None]),  # an inactive stream
     ]
+    a.cached("test-key", lambda: 1)  # a cache made before the copy is not the copy's
+    assert "test-key" in a._cache and "test-key" not in dataclasses.replace(a)._cache
     for stream, observations in cases:
         got = fu.score_hypotheses(posed, stream, observations, cfg, spacing)
         want = ref.score_hypotheses(posed, stream, [o if o is not None else a for o in observations], cfg, spacing)

@@ -87,8 +87,9 @@ class Observation:
     background_px: torch.Tensor | None = None
     #: cached model -> camera affine maps {(dtype, device): (A (3, 3), b (3,), f (2,), c (2,))}
     _projector: dict = field(default_factory=dict, repr=False, compare=False)
-    #: other per-frame constants made on first use (view bounds, host copies, cloud samples)
-    _cache: dict = field(default_factory=dict, repr=False, compare=False)
+    #: values derived from the points, made on first use (host copy, fusion cloud samples); not an
+    #: init field, so ``dataclasses.replace`` starts a copy with an empty one
+    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def cached(self, key, make):
         """``make()``, made once per observation for ``key``."""
