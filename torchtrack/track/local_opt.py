@@ -55,10 +55,10 @@ from scipy.spatial import cKDTree
 
 from ..body import kinematics as kin
 from ..body import skeleton as sk
-from ..fit.correspondences import in_view
 from ..fit.energy import TAU, robust_cost, robust_weights
 from .free_space import FreeSpaceConfig, free_space_energy, free_space_pairs, free_space_system
-from .observation import Observation, SpaceMap, hidden_mask, in_view_mask, point_spacing, visible_mask
+from .observation import (Observation, SpaceMap, facing_mask, hidden_mask, in_view_fast, in_view_mask, point_spacing,
+                          visible_mask)
 
 __all__ = [
     "BodyTemplate",
@@ -76,10 +76,12 @@ __all__ = [
     "gauss_newton",
     "gn_iterate",
     "gn_start",
+    "host_float64",
     "in_view_mask",
     "make_pairs",
     "merge_states",
     "nearest_rows",
+    "nearest_rows_host",
     "normal_equations_batched",
     "pair_energy",
     "point_spacing",
@@ -232,41 +234,52 @@ class PairBatch(NamedTuple):
     weight: torch.Tensor
 
 
-def _sample(count: int, n: int, gen: torch.Generator) -> torch.Tensor:
+def _sample(count: int, n: int, gen: torch.Generator) -> np.ndarray:
+    """``n`` distinct indices below ``count`` drawn from ``gen`` (all of them, in order, if
+    ``count <= n``; then no random number is drawn)."""
     if count <= n:
-        return torch.arange(count)
-    return torch.randperm(count, generator=gen)[:n]
+        return np.arange(count)
+    return torch.randperm(count, generator=gen)[:n].numpy()
 
 
-def _mesh_to_cloud(v: torch.Tensor, vis: torch.Tensor, obs: Observation, cfg: LocalOptConfig):
-    """num_mesh visible vertices of one stream with their nearest cloud points:
-    (vertex (n_m,), target (n_m, 3), distance (n_m,), valid (n_m,) bool), padded."""
-    n_m = cfg.num_mesh
-    vertex = torch.zeros(n_m, dtype=torch.long)
-    target = torch.zeros(n_m, 3, dtype=v.dtype)
-    dist = torch.full((n_m,), float("inf"), dtype=v.dtype)
-    vis_ids = vis.nonzero().squeeze(1).cpu()
-    if vis_ids.numel() and len(obs.index):
-        vm = vis_ids[_sample(vis_ids.numel(), n_m, obs.generator)]
-        d_m, i_m = obs.index.nearest(v[vm].cpu())
-        m = vm.numel()
-        vertex[:m], target[:m], dist[:m] = vm, obs.points[i_m].cpu().to(v.dtype), d_m.to(v.dtype)
-    return vertex, target, dist
+def _mesh_to_cloud(v: np.ndarray, vis: np.ndarray, obs: Observation, cfg: LocalOptConfig, vertex, target, dist):
+    """num_mesh visible vertices of one stream with their nearest cloud points, written into its
+    rows vertex (n_m,) long, target (n_m, 3), distance (n_m,) (host arrays, padded by the caller):
+    v (M, 3) float64 and vis (M,) bool host arrays."""
+    vis_ids = np.flatnonzero(vis)
+    if vis_ids.size and len(obs.index):
+        vm = vis_ids[_sample(vis_ids.size, cfg.num_mesh, obs.generator)]
+        d_m, i_m = obs.index.tree.query(v[vm])
+        m = vm.size
+        vertex[:m], target[:m], dist[:m] = vm, obs.host_points()[i_m], d_m
 
 
 def nearest_rows(x: torch.Tensor, y: torch.Tensor, allowed: torch.Tensor | None = None) -> torch.Tensor:
     """Index (B, N) of the nearest of points y (B, M, 3) to each of x (B, N, 3), among ``allowed``
     (B, M) bool (rows without any allowed point get index 0). One small host k-d tree per batch
-    row (faster than a dense distance matrix at these sizes, about 2.5x on this CPU)."""
-    out = torch.zeros(x.shape[:2], dtype=torch.long)
-    xs, ys = x.detach().cpu().double().numpy(), y.detach().cpu().double().numpy()
-    for b in range(x.shape[0]):
-        ids = torch.arange(y.shape[1]) if allowed is None else allowed[b].nonzero().squeeze(1).cpu()
-        if ids.numel() == 0:
+    row (faster than a dense distance matrix at these sizes, about 2.5x on this CPU); the
+    bookkeeping is numpy (no torch op per row)."""
+    mask = None if allowed is None else allowed.detach().cpu().numpy()
+    return nearest_rows_host(host_float64(x), host_float64(y), mask).to(x.device)
+
+
+def nearest_rows_host(xs: np.ndarray, ys: np.ndarray, allowed: np.ndarray | None) -> torch.Tensor:
+    """:func:`nearest_rows` of host arrays xs (B, N, 3), ys (B, M, 3) float64, allowed (B, M) bool or
+    None; a host tensor (B, N) long."""
+    out = np.zeros(xs.shape[:2], dtype=np.int64)
+    for b in range(xs.shape[0]):
+        ids = None if allowed is None else np.flatnonzero(allowed[b])
+        if ids is not None and ids.size == 0:
             continue
-        _, j = cKDTree(ys[b, ids.numpy()], balanced_tree=False, compact_nodes=False).query(xs[b])
-        out[b] = ids[torch.as_tensor(j, dtype=torch.long)]
-    return out.to(x.device)
+        _, j = cKDTree(ys[b] if ids is None else ys[b, ids], balanced_tree=False, compact_nodes=False).query(xs[b])
+        out[b] = j if ids is None else ids[j]
+    return torch.from_numpy(out)
+
+
+def host_float64(x: torch.Tensor) -> np.ndarray:
+    """x as a float64 host array (what the k-d trees take; float32 -> float64 is exact)."""
+    x = x.detach() if x.requires_grad else x
+    return (x if x.device.type == "cpu" else x.cpu()).numpy().astype(np.float64)
 
 
 def make_pairs(posed: Posed, observations: Sequence[Observation], cfg: LocalOptConfig) -> PairBatch:
@@ -280,15 +293,21 @@ def make_pairs(posed: Posed, observations: Sequence[Observation], cfg: LocalOptC
     B, n_c = v.shape[0], cfg.num_cloud
     vis, observed, cand = zip(*(_stream_masks(v[b], posed.normals[b], o, cfg) for b, o in enumerate(observations)))
     vis, cand = torch.stack(vis), torch.stack(cand)
-    mesh = [_mesh_to_cloud(v[b], vis[b] & observed[b], o, cfg) for b, o in enumerate(observations)]
-    vm, tm, dm = (torch.stack(t).to(dev) for t in zip(*mesh))
-    pts = torch.zeros(B, n_c, 3, dtype=dt, device=dev)
-    have = torch.zeros(B, n_c, dtype=torch.bool, device=dev)
+    v_host, use = host_float64(v), (vis & torch.stack(observed)).cpu().numpy()
+    npdt = torch.empty((), dtype=dt).numpy().dtype
+    vm = np.zeros((B, cfg.num_mesh), dtype=np.int64)
+    tm = np.zeros((B, cfg.num_mesh, 3), dtype=npdt)
+    dm = np.full((B, cfg.num_mesh), np.inf, dtype=npdt)  # the k-d distances rounded to dt
     for b, o in enumerate(observations):
+        _mesh_to_cloud(v_host[b], use[b], o, cfg, vm[b], tm[b], dm[b])
+    pts = np.zeros((B, n_c, 3), dtype=npdt)
+    have = np.zeros((B, n_c), dtype=bool)
+    for b, o in enumerate(observations):  # after every stream's mesh sample (streams may share a generator)
         ci = _sample(len(o.index), n_c, o.generator)
-        pts[b, :ci.numel()] = o.points[ci].to(pts)
-        have[b, :ci.numel()] = True
-    vc = nearest_rows(pts, v, cand)  # (B, n_c)
+        pts[b, :ci.size] = o.host_points()[ci]
+        have[b, :ci.size] = True
+    vc = _from_host(nearest_rows_host(pts.astype(np.float64), v_host, cand.cpu().numpy()), dev)  # (B, n_c)
+    vm, tm, dm, pts, have = (_from_host(x, dev) for x in (vm, tm, dm, pts, have))
     dc = torch.linalg.vector_norm(pts - gather_rows(v, vc), dim=-1)
     dc = torch.where(have & cand.any(1, keepdim=True), dc, torch.full_like(dc, float("inf")))
     ok_m, ok_c = dm <= cfg.max_distance, dc <= cfg.max_distance
@@ -298,16 +317,21 @@ def make_pairs(posed: Posed, observations: Sequence[Observation], cfg: LocalOptC
     return PairBatch(torch.cat([vm, vc], 1), torch.cat([tm, pts], 1), dist > cfg.tau, torch.cat([w_m, w_c], 1))
 
 
+def _from_host(x, device: torch.device) -> torch.Tensor:
+    """A host array or tensor on ``device`` (no op when that is the host)."""
+    x = torch.from_numpy(x) if isinstance(x, np.ndarray) else x
+    return x if device.type == "cpu" else x.to(device)
+
+
 def _stream_masks(v: torch.Tensor, normals: torch.Tensor, obs: Observation, cfg: LocalOptConfig):
     """One stream's tracking vertices v (M, 3), normals (M, 3) from one projection: visible (M,)
     bool (:func:`visible_mask`), observed (M,) bool (inside the margins, :func:`in_view_mask`)
     and the cloud -> mesh candidates (M,) bool (the visible ones, or with ``cloud_to_hidden``
     those visible but for the occlusion test)."""
     proj = obs.project(v)
-    seen = visible_mask(v, normals, obs, cfg.occlusion_tol, occlusion=False, proj=proj)
+    seen = facing_mask(v, normals, obs) & in_view_fast(proj, obs)
     vis = seen & ~hidden_mask(proj, obs, cfg.occlusion_tol)
-    observed = in_view(proj, obs.camera, border_px=cfg.border_margin_px, depth_range=obs.depth_range,
-                       range_margin=cfg.range_margin)
+    observed = in_view_fast(proj, obs, cfg.border_margin_px, cfg.range_margin)
     return vis, observed, seen if cfg.cloud_to_hidden else vis
 
 
@@ -315,8 +339,8 @@ def gather_rows(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     """x (B, M, ...) gathered at index (B, n) -> (B, n, ...) (one ``index_select`` on the flattened
     batch: cheaper than advanced indexing)."""
     B, M = x.shape[:2]
-    if B == 1:
-        return x[0].index_select(0, index[0])[None]
+    if B == 1:  # one op on dim 1 (cheaper than select, index_select on dim 0, unsqueeze)
+        return x.index_select(1, index.view(-1))
     flat = (index + M * torch.arange(B, device=index.device)[:, None]).reshape(-1)
     return x.reshape(B * M, *x.shape[2:]).index_select(0, flat).reshape(*index.shape, *x.shape[2:])
 
@@ -348,16 +372,16 @@ def normal_equations_batched(posed: Posed, pairs: PairBatch, cfg: LocalOptConfig
     plane = (diff * nrm).sum(-1)
     dist = torch.where(pairs.point, torch.linalg.vector_norm(diff, dim=-1), plane.abs())
     J = gather_rows(posed.jacobian, pairs.vertex)  # (B, n, 3, 31)
-    nJ = torch.einsum("bnc,bncd->bnd", nrm, J)  # plane rows
+    nJ = (nrm.unsqueeze(-1) * J).sum(2)  # plane rows (B, n, 31); the 3-term sum in order, as a product would
     w = pairs.weight * robust_weights(dist, cfg.robust, cfg.delta)
-    w_pt = (w * pairs.point).repeat_interleave(3, dim=1)  # (B, 3n)
     w_pl = w * ~pairs.point
     B, n = w.shape
-    Jf = J.reshape(B, n * 3, -1)
-    Jw = Jf * w_pt[..., None]
-    nJw = nJ * w_pl[..., None]
-    H = Jw.transpose(1, 2) @ Jf + nJw.transpose(1, 2) @ nJ
-    g = (Jw.transpose(1, 2) @ diff.reshape(B, n * 3, 1))[..., 0] + (nJw.transpose(1, 2) @ plane[..., None])[..., 0]
+    Jf = J.view(B, n * 3, -1)
+    Jw = (J * (w * pairs.point).view(B, n, 1, 1)).view(B, n * 3, -1)  # point rows, each weighted 3 times
+    nJw = nJ * w_pl.unsqueeze(-1)
+    JwT, nJwT = Jw.transpose(1, 2), nJw.transpose(1, 2)
+    H = torch.bmm(JwT, Jf) + torch.bmm(nJwT, nJ)
+    g = torch.bmm(JwT, diff.view(B, n * 3, 1)).view(B, -1) + torch.bmm(nJwT, plane.unsqueeze(-1)).view(B, -1)
     energy = (pairs.weight * robust_cost(dist, cfg.robust, cfg.delta)).sum(1)
     return H, g, energy
 
@@ -512,7 +536,13 @@ def gauss_newton(model, templates: BodyTemplate | Sequence[BodyTemplate], poses:
 
 
 def _select_posed(acc: torch.Tensor, a: Posed, b: Posed, keep_jacobian: bool) -> Posed:
-    pick = lambda x, y: torch.where(acc.reshape(-1, *([1] * (x.ndim - 1))), x, y)
+    flags = {}  # acc (B,) shaped (B, 1, ...) once per rank
+
+    def pick(x, y):
+        if x.ndim not in flags:
+            flags[x.ndim] = acc.view(-1, *([1] * (x.ndim - 1)))
+        return torch.where(flags[x.ndim], x, y)
+
     jac = pick(a.jacobian, b.jacobian) if keep_jacobian and a.jacobian is not None else None
     return Posed(pick(a.vertices, b.vertices), pick(a.normals, b.normals), pick(a.joints, b.joints),
                  pick(a.transforms, b.transforms), jac)
