@@ -25,7 +25,10 @@ Per frame and stream (:meth:`BatchTracker.step`; streams are batched stage by st
 5. **Late fusion** (:mod:`.fusion`): database poses re-placed at the cloud centroid,
    every hypothesis (database poses, the local result) scored with the symmetric sparse
    distance, the best kept (the local result wins within ``switch_margin``); the best
-   database pose is refined too when the local result wins (``refine_challenger``).
+   database pose is refined too when the local result wins (``refine_challenger``). With
+   ``reflect_lookup`` the database poses also compete as their depth-reflected twins
+   (:mod:`.continuity`), and ``flip_margin`` makes a hypothesis that turns the tracked
+   facing round win by more.
    Refinement: ``refine_iterations`` more for the local result, ``database_iterations``
    for database poses, ``init_iterations`` when (re-)initialising; the refined scores
    pick the result.
@@ -36,7 +39,10 @@ Lost track: no person in the frame gives ``lost=True``, confidence 0 and the las
 pose held, and drops the track: when somebody is seen again the tracker
 re-initialises from the database plus standing poses (facing the camera and turned
 by ``init_yaws``) and, with ``reflect_init``, their depth-reflected twins (:mod:`.continuity`;
-the best of the other facing is refined too) with ``init_iterations``. A final score
+the best of the other facing is refined too) with ``init_iterations``. The best refined start
+of the other facing is then tracked alongside for ``rival_frames`` frames (local optimisation
+only) and replaces the track if its mean local score is lower: one frame hardly tells front
+from back, several do. A final score
 above ``lost_score`` for ``lost_after`` frames in a row also reports ``lost=True``
 (confidence 0), while the local track continues and the database is queried on every
 frame until the score recovers (discarding a partly right track for a worse re-initialisation was measured
@@ -438,24 +444,11 @@ class BatchTracker:
 
     def _flip_penalty(self, q: torch.Tensor, st: torch.Tensor) -> torch.Tensor:
         """(H,) :func:`.continuity.flip_penalty` of hypotheses q (H, 31) of streams st (H,)."""
-        c = self.config
-        if (c.flip_margin <= 0 and c.reinit_flip_margin <= 0) or q.shape[0] == 0:
+        if self.config.flip_margin <= 0 or q.shape[0] == 0:
             return torch.zeros(q.shape[0], dtype=q.dtype)
-        ref = {b: self._facing_reference(b) for b in set(st.tolist())}
-        yaw = torch.tensor([ref[b][0] for b in st.tolist()], dtype=q.dtype)
-        margin = torch.tensor([ref[b][1] for b in st.tolist()], dtype=q.dtype)
-        return ct.flip_penalty(q[:, 3], yaw, 1.0) * margin
-
-    def _facing_reference(self, b: int) -> tuple[float, float]:
-        """(root yaw, margin) of stream b's facing prior: its tracked pose with ``flip_margin``; on a
-        re-initialisation soon after a track, the last tracked pose with ``reinit_flip_margin``;
-        else (NaN, 0)."""
-        s, c = self.streams[b], self.config
-        if s.pose is not None:
-            return float(s.pose[3]), c.flip_margin
-        if s.held is not None and s.frame - s.held.frame <= c.reinit_memory:
-            return float(s.held.pose[3]), c.reinit_flip_margin
-        return float("nan"), 0.0
+        ref = torch.tensor([float("nan") if self.streams[b].pose is None else float(self.streams[b].pose[3])
+                            for b in st.tolist()], dtype=q.dtype)
+        return ct.flip_penalty(q[:, 3], ref, self.config.flip_margin)
 
     def _refine(self, obs, cands: list[Candidate], local: LocalResult | None) -> Selection:
         """Refine the candidates and keep the best per stream."""

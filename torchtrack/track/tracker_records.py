@@ -76,26 +76,22 @@ class TrackerConfig:
     #: while tracking, the database poses of a lookup compete as their twins too (a database pose
     #: of the wrong facing explains the silhouette as well as its twin; with ``flip_margin`` the
     #: twin that keeps the tracked facing is preferred)
-    reflect_lookup: bool = False
+    reflect_lookup: bool = True
     #: only twins facing more than this (radians) away from their originals are tried (a body seen
     #: side-on has a same-facing twin with near and far limbs swapped; 0: every twin)
     reflect_min_turn: float = 1.5708
     #: a hypothesis facing more than 90 degrees away from the tracked pose must score better than
-    #: the local result by this much more (metres; 0: no facing prior; :func:`.continuity.flip_penalty`)
-    flip_margin: float = 0.0
+    #: the local result by this much more (metres; 0: no facing prior; :func:`.continuity.flip_penalty`).
+    #: With ``reflect_lookup`` the twin that keeps the facing then wins over a flipped database pose
+    flip_margin: float = 0.005
     #: deferred front/back decision (:mod:`.continuity`): after a (re-)initialisation the best
     #: refined start of the other facing is tracked alongside as a rival for ``rival_frames``
     #: frames (local optimisation only); if its mean local score is then lower than the track's
     #: by more than ``rival_margin`` (metres) the track continues from it (0 frames: off). A
     #: depth silhouette hardly tells front from back in one frame; knee and elbow bends and the
     #: feet over several frames do
-    rival_frames: int = 0
+    rival_frames: int = 10
     rival_margin: float = 0.0
-    #: the same prior on re-initialisation within ``reinit_memory`` frames of the last tracked frame,
-    #: against that frame's facing (a body that left the view briefly rarely comes back turned
-    #: round); metres, 0: none
-    reinit_flip_margin: float = 0.0
-    reinit_memory: int = 30
     #: re-rank ``rerank_candidates`` poses per query by the cloud's depth descriptor (databases with
     #: descriptors)
     depth_rerank: bool = True
