@@ -77,7 +77,7 @@ def main() -> None:
                     help="TrackerConfig.reflect_init / reflect_local on (A/B; no value: both off)")
     ap.add_argument("--flip-margin", type=float, default=None, help="TrackerConfig.flip_margin, metres (A/B)")
     ap.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE",
-                    help="TrackerConfig fields, e.g. init_candidates=4 fusion.challengers=2 (A/B)")
+                    help="TrackerConfig fields, e.g. rival_frames=0 flip_margin=0.01 (A/B)")
     ap.add_argument("--conditions", nargs="+", default=["known", "unknown"], choices=["known", "unknown"])
     ap.add_argument("--out", default=None, help="JSON path (default bench/camera.json)")
     args = ap.parse_args()

@@ -47,10 +47,8 @@ def main() -> None:
                          "both off)")
     ap.add_argument("--reflect-min-turn", type=float, default=None, help="TrackerConfig.reflect_min_turn (A/B)")
     ap.add_argument("--flip-margin", type=float, default=None, help="TrackerConfig.flip_margin, metres (A/B)")
-    ap.add_argument("--db-heading-copies", type=int, default=None,
-                    help="PoseDatabase.build heading_copies: motion poses turned to random headings (A/B)")
     ap.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE",
-                    help="TrackerConfig fields for both trackers, e.g. init_candidates=4 fusion.challengers=2 (A/B)")
+                    help="TrackerConfig fields for both trackers, e.g. rival_frames=0 flip_margin=0.01 (A/B)")
     ap.add_argument("--subjects", type=int, nargs="+", default=[131, 7],
                     help="CMU subjects of the clips (default the test subjects 131 and 7; a training subject, "
                          "e.g. 6, makes a validation run and is left out of the databases)")
@@ -67,7 +65,6 @@ def main() -> None:
                            reflect=None if args.reflect is None else tuple(args.reflect),
                            reflect_min_turn=args.reflect_min_turn, flip_margin=args.flip_margin,
                            local_free_space_weight=args.local_free_space_weight, tracker_overrides=tuple(args.set),
-                           db_heading_copies=args.db_heading_copies,
                            subjects=tuple(args.subjects),
                            trackers=tuple(args.trackers), trials=None if args.trials is None else tuple(args.trials))
     res = run_real_motion(cfg, pictures=args.pictures)

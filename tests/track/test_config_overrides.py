@@ -10,18 +10,25 @@ from torchtrack.track.tracker_records import TrackerConfig, with_overrides
 
 def test_overrides_set_nested_fields_with_their_types():
     base = TrackerConfig()
-    c = with_overrides(base, ["init_candidates=4", "fusion.challengers=2", "reflect_init=false",
-                              "init_yaws=[1.5, -1.5]", "fusion.cap=1", "lookup_ratio=null", "mode=local"])
-    assert (c.init_candidates, c.fusion.challengers, c.reflect_init) == (4, 2, False)
+    c = with_overrides(base, ["rival_frames=4", "fusion.num_cloud=150", "reflect_init=false",
+                              "init_yaws=[1.5, -1.5]", "fusion.cap=1", "lookup_ratio=null", "mode=local",
+                              "process_width=null", "rival_margin = 0.002"])
+    assert (c.rival_frames, c.fusion.num_cloud, c.reflect_init) == (4, 150, False)
     assert c.init_yaws == (1.5, -1.5) and c.lookup_ratio is None and c.mode == "local"
+    assert c.process_width is None and c.rival_margin == 0.002
     assert isinstance(c.fusion.cap, float) and c.fusion.cap == 1.0
-    assert c.fusion.switch_margin == base.fusion.switch_margin and base.init_candidates == 1  # a copy
+    assert c.fusion.switch_margin == base.fusion.switch_margin and base.rival_frames == 10  # a copy
     assert with_overrides(base, []) == base
 
 
-@pytest.mark.parametrize("text, words", [("nope=1", ["no field 'nope'", "init_candidates"]),
-                                         ("fusion.zz=1", ["FusionConfig", "challengers"]),
-                                         ("k.x=1", ["not a nested config"]), ("k", ["FIELD=VALUE"])])
+@pytest.mark.parametrize("text, words", [("nope=1", ["no field 'nope'", "rival_frames"]),
+                                         ("fusion.zz=1", ["FusionConfig", "num_cloud"]),
+                                         ("k.x=1", ["not a nested config"]), ("k", ["FIELD=VALUE"]),
+                                         ("reflect_init=False", ["not a JSON value", "bool"]),
+                                         ("k=8.5", ["does not fit", "int"]), ("k=true", ["does not fit"]),
+                                         ("init_yaws=1.0", ["does not fit", "tuple"]),
+                                         ("fusion=3", ["nested config", "fusion.FIELD=VALUE"]),
+                                         ("fusion.cap=null", ["does not fit", "float"])])
 def test_bad_overrides_name_the_problem(text, words):
     with pytest.raises(TorchtrackError) as e:
         with_overrides(TrackerConfig(), [text])

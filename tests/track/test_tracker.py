@@ -2,6 +2,7 @@
 handling and recovery, batch == single, the baseline and the ablations, the CLI."""
 
 import argparse
+from dataclasses import replace
 import json
 from types import SimpleNamespace
 
@@ -242,16 +243,6 @@ def test_cli_track_writes_every_output(body_model, m1, small_db, camera, clip, t
         bad.func(bad)
 
 
-def test_more_init_candidates_never_start_worse(body_model, m1, small_db, camera, moving_clip):
-    """Refining the 4 best-scored start hypotheses is a superset of refining the best one (the
-    same rows, the same iterations), and the refined scores pick: the start can only score better."""
-    scores = {}
-    for n in (1, 4):
-        tracker = Tracker(body_model, m1, small_db, camera, TrackerConfig(init_candidates=n))
-        scores[n] = tracker.step(moving_clip.depth[0]).score
-    assert scores[4] <= scores[1] + 1e-6, scores
-
-
 def test_a_body_with_its_back_to_the_camera_keeps_its_facing(body_model, m1, small_db, camera):
     """The moving D2 second turned round (the back to the camera), whose silhouette is that of a
     frontal body: every frame must face the true way (within 90 degrees) and track as well as the
@@ -271,3 +262,51 @@ def test_a_body_with_its_back_to_the_camera_keeps_its_facing(body_model, m1, sma
         flips += int(facing_differs(r.pose[3:4], back.poses[t, 3:4])[0])
     # measured 8.2 mm mean, 14.3 max, no flip (the frontal clip: 8.2 mm); the bound is 2x
     assert flips == 0 and np.mean(errors) < 17.0, (flips, errors)
+
+
+def test_a_batch_with_an_empty_stream_tracks_the_others(body_model, m1, small_db, camera, clip, empty_room):
+    """One stream sees a person, the other an empty room, from the first frame on (database
+    hypotheses for one stream only): the person's stream tracks exactly as a single tracker, the
+    other is lost."""
+    batch = BatchTracker(body_model, [m1, m1], [small_db, small_db], camera)
+    single = Tracker(body_model, m1, small_db, camera)
+    for t in range(8):
+        a, b = batch.step([clip.depth[t], empty_room])
+        s = single.step(clip.depth[t])
+        assert b.lost and b.confidence == 0.0 and not a.lost
+        assert torch.allclose(a.joints, s.joints, atol=1e-5)
+
+
+def test_a_winning_rival_takes_over_and_resumes_exactly(body_model, m1, camera, clip):
+    """The deferred front/back decision, forced (``rival_margin=-1``: the rival always wins after
+    ``rival_frames``), in "local" mode (no database lookup to turn the track back): the track
+    continues from the other-facing start on the decision frame and keeps facing away (its score
+    then measured 37-41 mm against 14-15 mm before); a checkpoint taken while the rival runs
+    resumes to identical results; with ``rival_frames=0`` the clip never turns round."""
+    import json as js
+
+    from torchtrack.track import checkpoint
+    from torchtrack.track.continuity import facing_differs
+
+    forced = TrackerConfig(mode="local", rival_frames=3, rival_margin=-1.0)
+    tracker = Tracker(body_model, m1, None, camera, forced)
+    first = tracker.step(clip.depth[0])
+    assert tracker.batch.streams[0].rival is not None  # the other-facing start, tracked alongside
+    tracker.step(clip.depth[1])
+    arrays, meta = checkpoint.tracker_state(tracker)
+    assert meta["version"] == 2
+    later = [tracker.step(clip.depth[t]) for t in range(2, 8)]
+    assert tracker.batch.streams[0].rival is None  # decided on frame 3
+    turned = [bool(facing_differs(r.pose[3:4], first.pose[3:4])[0]) for r in later]
+    assert turned == [False, True, True, True, True, True], turned
+
+    resumed = Tracker(body_model, m1, None, camera, forced)
+    checkpoint.restore_tracker_state(resumed, arrays, js.loads(js.dumps(meta)))
+    assert resumed.batch.streams[0].rival_age == 1
+    for t, r in zip(range(2, 8), later):
+        assert torch.equal(resumed.step(clip.depth[t]).pose, r.pose)
+
+    plain = Tracker(body_model, m1, None, camera, replace(forced, rival_frames=0))
+    rs = [plain.step(clip.depth[t]) for t in range(8)]
+    assert plain.batch.streams[0].rival is None
+    assert not any(bool(facing_differs(r.pose[3:4], rs[0].pose[3:4])[0]) for r in rs)

@@ -86,8 +86,6 @@ class RealMotionConfig:
     #: ``TrackerConfig.reflect_min_turn`` and ``flip_margin`` (radians, metres); None: default
     reflect_min_turn: float | None = None
     flip_margin: float | None = None
-    #: ``PoseDatabase.build(heading_copies=...)``; None: default
-    db_heading_copies: int | None = None
     #: further ``TrackerConfig`` fields, "field=value" (:func:`torchtrack.track.tracker_records.with_overrides`)
     tracker_overrides: tuple[str, ...] = ()
 
@@ -179,8 +177,7 @@ def _databases(model: BodyModel, cfg: RealMotionConfig):
     t0 = time.perf_counter()
     first = PoseDatabase.build(model, Actor.benchmark(model, cfg.actors[0]), size=cfg.db_size, seed=cfg.seed,
                                progress=False, mocap=cfg.mocap,
-                               exclude_subjects=tuple(sorted({*TEST_SUBJECTS, *cfg.subjects})),
-                               **({} if cfg.db_heading_copies is None else {"heading_copies": cfg.db_heading_copies}))
+                               exclude_subjects=tuple(sorted({*TEST_SUBJECTS, *cfg.subjects})))
     pose_set = PoseSet(first.poses, first.lift, first.source)
     dbs = {cfg.actors[0]: first}
     for a in cfg.actors[1:]:

@@ -25,9 +25,24 @@ with root yaw
 
     yaw' = 2 c + pi - yaw
 
-and the same pelvis position (the plane passes through the pelvis). The tracker adds the twins
-of its hypotheses when it (re-)initialises (``TrackerConfig.reflect_init``, on) and, with
-``reflect_local`` (off), the twin of its local result on lookup frames; the refined scores decide.
+and the same pelvis position (the plane passes through the pelvis). How the tracker uses the
+twins (:class:`~.tracker_records.TrackerConfig`; the refined scores decide):
+
+* ``reflect_init`` (on): on (re-)initialisation every hypothesis also competes as its twin, and
+  the best of the other facing is refined too;
+* ``rival_frames`` (10): that other-facing start is then tracked alongside by the local
+  optimisation and takes over if its mean local score over those frames is lower (one frame
+  hardly tells front from back, the knee and elbow bends and the feet of several frames do).
+  A database pose that wins in the meantime ends the rival without a decision;
+* ``reflect_lookup`` (on): while tracking, the database poses of a lookup compete as their
+  twins, and with ``flip_margin`` (5 mm) a hypothesis facing more than 90 degrees away from the
+  track must score that much better (:func:`flip_penalty`): a database pose of the wrong facing
+  explains the silhouette as well as its twin, so the twin that keeps the facing wins;
+* ``reflect_local`` (off): the twin of the local result on lookup frames.
+
+Measured on validation subjects 1, 3 and 6 (held out of the databases; README, "Real motion"):
+a wrong-facing database pose taking over in the middle of a back-to-the-camera clip was the
+largest error that remained after ``reflect_init``.
 
 Shapes: H hypotheses, 31 pose DoF.
 """

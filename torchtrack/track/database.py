@@ -137,15 +137,14 @@ class PoseDatabase:
               device: str | torch.device = "cpu", frame: str = "view", index: str = "hnsw",
               bvh: Sequence[str | os.PathLike] = (), min_distance: float = 0.01, library_seconds: float = 180.0,
               chunk: int = 8192, progress: bool = True, mocap: bool = True,
-              exclude_subjects: Sequence[int] = (), heading_copies: int = 0) -> "PoseDatabase":
+              exclude_subjects: Sequence[int] = ()) -> "PoseDatabase":
         """Build the database of ``actor`` (its rest_vertices (P, 3)).
 
         ``poses``: a ready pose set (PoseSet, or poses (N, 31) used as given, no
         thinning); default: :func:`candidate_poses` from the motion library (take 1,
         ``library_seconds`` per class), the shipped real-motion pose set (``mocap``; CMU
         subjects ``exclude_subjects`` left out, see :func:`mocap_pose_set`), ``bvh`` files
-        and the sampler (``heading_copies``: see :func:`candidate_poses`); ``db.config["sources"]``
-        counts the poses of each. ``index``: "hnsw"
+        and the sampler; ``db.config["sources"]`` counts the poses of each. ``index``: "hnsw"
         (default; measured 20x faster lookups than "flat" at recall 0.996-0.999 for k <= 32
         and 50,000 poses, for 1-8 s more build time) or "flat" (exact).
         """
@@ -157,8 +156,7 @@ class PoseDatabase:
             extras = [p for p in (mocap_pose_set(exclude_subjects) if mocap else None,
                                   bvh_poses(bvh, model) if bvh else None) if p is not None]
             extra = PoseSet(*(torch.cat(t) for t in zip(*extras))) if extras else None
-            poses = candidate_poses(model, size, seed, frame, lib, extra, min_distance, progress=progress,
-                                    heading_copies=heading_copies)
+            poses = candidate_poses(model, size, seed, frame, lib, extra, min_distance, progress=progress)
         elif isinstance(poses, torch.Tensor):
             n = poses.shape[0]
             poses = PoseSet(poses.float(), torch.zeros(n), torch.zeros(n, dtype=torch.int8))
@@ -167,7 +165,7 @@ class PoseDatabase:
                             progress=progress)
         db.config.update(size=int(size), seed=int(seed), min_distance=float(min_distance),
                          library_seconds=float(library_seconds), bvh=[str(p) for p in bvh], mocap=bool(mocap),
-                         exclude_subjects=[int(x) for x in exclude_subjects], heading_copies=int(heading_copies),
+                         exclude_subjects=[int(x) for x in exclude_subjects],
                          sources=source_counts(db.source),
                          pose_set_s=round(t1 - t0, 3), features_s=round(time.perf_counter() - t1, 3))
         return db

@@ -106,8 +106,6 @@ class FusionConfig:
     switch_margin: float = 0.002
     #: also refine the best database pose when the local result wins (the refined scores decide)
     refine_challenger: bool = True
-    #: how many of the best-scored database poses are refined as challengers (with ``refine_challenger``)
-    challengers: int = 1
     #: confidence is 1 at or below ``score_good`` and 0 at or above ``score_bad`` (metres)
     score_good: float = 0.012
     score_bad: float = 0.05
@@ -289,8 +287,12 @@ def replace_at_cloud(poses: torch.Tensor, posed: Posed, stream: torch.Tensor, ob
     ``posed`` vertices move by the shift (the caller adds it)."""
     v = posed.vertices[:, :num_vertices]
     n = posed.normals[:, :num_vertices]
-    cam = torch.stack([o.camera_position.to(v) for o in observations])[stream]  # (H, 3)
-    cen = torch.stack([o.centroid.to(v) for o in observations])[stream]
+    # streams without a person (None) have no hypotheses: index only the present observations
+    present = [b for b, o in enumerate(observations) if o is not None]
+    row = torch.full((len(observations),), -1, dtype=torch.long)
+    row[present] = torch.arange(len(present))
+    cam = torch.stack([observations[b].camera_position.to(v) for b in present])[row[stream]]  # (H, 3)
+    cen = torch.stack([observations[b].centroid.to(v) for b in present])[row[stream]]
     ray = v - cam[:, None]
     ray = ray / ray.norm(dim=-1, keepdim=True).clamp_min(1e-9)
     w = (-(ray * n).sum(-1)).clamp_min(0)  # projected area per vertex area

@@ -86,13 +86,6 @@ def sample_poses(n: int, generator: torch.Generator, base: torch.Tensor | None =
     return out.float()
 
 
-def turned_poses(poses: PoseSet, generator: torch.Generator) -> PoseSet:
-    """``poses`` with every heading (root yaw) replaced by a uniform random one in [-pi, pi)."""
-    q = poses.poses.clone()
-    q[:, 3] = (torch.rand(q.shape[0], generator=generator, dtype=torch.float64) * 2 - 1).to(q.dtype) * math.pi
-    return PoseSet(q, poses.lift, poses.source)
-
-
 def library_poses(take: int = 1, seconds_per_class: float = 180.0, seed: int = 0, model=None) -> PoseSet:
     """Poses of take ``take`` of the synthetic motion library, all difficulty classes."""
     from ..synth.motions import motion_library
@@ -221,12 +214,10 @@ def thin_poses(descriptors: torch.Tensor, min_distance: float, kept: torch.Tenso
 def candidate_poses(model, size: int, seed: int = 0, frame: str = "view", library: PoseSet | None = None,
                     extra: PoseSet | None = None, min_distance: float = 0.01, mirror: bool = True,
                     max_rounds: int = 12, perturb_fraction: float = 0.5, perturb_deg: float = 12.0,
-                    progress: bool = True, heading_copies: int = 0) -> PoseSet:
+                    progress: bool = True) -> PoseSet:
     """The thinned pose set of ``size`` poses (fewer, with a warning, if the sampler cannot
-    fill it): library and ``extra`` poses in random order, then their mirror images, then
-    ``heading_copies`` copies of all of them, each pose turned to a uniformly random heading
-    (recorded motion faces the camera mostly; a tracked person may face any way), then
-    sampler rounds. Poses are grounded on the mean body (root_tz)."""
+    fill it): library and ``extra`` poses in random order, then their mirror images,
+    then sampler rounds. Poses are grounded on the mean body (root_tz)."""
     g = torch.Generator().manual_seed(int(seed))
     parts = [p for p in (library, extra) if p is not None and p.poses.shape[0]]
     if parts:
@@ -235,7 +226,6 @@ def candidate_poses(model, size: int, seed: int = 0, frame: str = "view", librar
         if mirror:
             mirrored = torch.where(pool.source == 3, 4, 1).to(torch.int8)
             pool = PoseSet(*(torch.cat(t) for t in zip(pool, PoseSet(mirror_poses(pool.poses), pool.lift, mirrored))))
-        pool = PoseSet(*(torch.cat(t) for t in zip(pool, *[turned_poses(pool, g) for _ in range(heading_copies)])))
     else:
         pool = PoseSet(torch.zeros(0, sk.NUM_DOF), torch.zeros(0), torch.zeros(0, dtype=torch.int8))
     base = pool.poses

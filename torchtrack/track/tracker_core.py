@@ -425,13 +425,12 @@ class BatchTracker:
         for b in active:
             s = self.streams[b]
             picks = [int(pick[b])]
-            if picks[0] >= 0 and s.pose is None:  # (re-)initialisation
-                picks += fu.best_of_stream(sc, st, b, cfg.init_candidates, allowed=fresh)
-                if cfg.reflect_init:  # the best of the other facing too (see .continuity)
-                    away = fresh & ct.facing_differs(q[:, 3], q[picks[0], 3])
-                    picks += fu.best_of_stream(sc, st, b, cfg.init_candidates, allowed=away)
+            if picks[0] >= 0 and s.pose is None and cfg.reflect_init:  # the best of the other facing too
+                away = fresh & ct.facing_differs(q[:, 3], q[picks[0], 3])
+                picks += fu.best_of_stream(sc, st, b, 1, allowed=away)
             elif picks[0] >= 0 and is_local[picks[0]] and cfg.fusion.refine_challenger:
-                picks += fu.best_of_stream(sc, st, b, cfg.fusion.challengers, allowed=fresh)
+                # ranked with the facing prior: a flipped twin must not take the challenger's place
+                picks += fu.best_of_stream(sc + pen, st, b, 1, allowed=fresh)
             if b in twins:
                 picks.append(twins[b])
             for i in dict.fromkeys(picks):  # distinct, in order

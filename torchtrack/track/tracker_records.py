@@ -48,11 +48,6 @@ class TrackerConfig:
     refine_iterations: int = 1
     database_iterations: int = 3
     init_iterations: int = 6
-    #: on (re-)initialisation the ``init_candidates`` best-scored hypotheses (with ``reflect_init``
-    #: also the ``init_candidates`` best of the other facing) are refined with ``init_iterations``
-    #: and the refined scores pick the start (the score before refinement is a poor judge of a
-    #: rough database pose)
-    init_candidates: int = 1
     #: headings (radians) of the extra standing poses tried on (re-)initialisation, besides facing
     #: the camera
     init_yaws: tuple[float, ...] = (1.5708, -1.5708, 3.1416)
@@ -89,7 +84,9 @@ class TrackerConfig:
     #: frames (local optimisation only); if its mean local score is then lower than the track's
     #: by more than ``rival_margin`` (metres) the track continues from it (0 frames: off). A
     #: depth silhouette hardly tells front from back in one frame; knee and elbow bends and the
-    #: feet over several frames do
+    #: feet over several frames do. The rival exists only when a start of the other facing was
+    #: refined (``reflect_init``); a database pose that wins meanwhile ends it undecided; it gets
+    #: the local iterations only, the track also its refinement (a bias towards the track)
     rival_frames: int = 10
     rival_margin: float = 0.0
     #: re-rank ``rerank_candidates`` poses per query by the cloud's depth descriptor (databases with
@@ -138,37 +135,61 @@ class TrackerConfig:
 
 def with_overrides(config, assignments: Sequence[str]):
     """A copy of the frozen dataclass ``config`` (e.g. a :class:`TrackerConfig`) with
-    ``"field=value"`` assignments applied, dotted for nested configs
-    (``"fusion.challengers=2"``, ``"reflect_init=false"``, ``"init_yaws=[1.57, -1.57]"``).
-    Values are JSON (``true``, ``null``, numbers, lists: tuples where the field holds one);
-    anything else is taken as a string. An unknown field names the fields there are."""
+    ``"field=value"`` assignments applied, dotted for nested configs (``"fusion.cap=0.1"``,
+    ``"reflect_init=false"``, ``"init_yaws=[1.57, -1.57]"``, ``"lookup_ratio=null"``).
+
+    Values are JSON and must fit the field's current value: ``true``/``false`` for a flag, an
+    integer for an int, a number for a float, a list for a tuple, ``null`` where None is allowed
+    (the field is None now, or documented so), a bare word for a string. Anything else, or an
+    unknown field, raises :class:`~torchtrack.errors.TorchtrackError` naming the assignment."""
     for text in assignments:
         name, sep, raw = text.partition("=")
         if not sep or not name.strip():
             raise TorchtrackError(f"config override {text!r}: expected FIELD=VALUE")
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
-        config = _assign(config, name.strip().split("."), value, text)
+        config = _assign(config, name.strip().split("."), raw.strip(), text)
     return config
 
 
-def _assign(obj, path: list[str], value, text: str):
-    names = [f.name for f in dataclasses.fields(obj)]
-    if path[0] not in names:
+def _assign(obj, path: list[str], raw: str, text: str):
+    fields = {f.name: f for f in dataclasses.fields(obj)}
+    if path[0] not in fields:
         raise TorchtrackError(f"config override {text!r}: {type(obj).__name__} has no field {path[0]!r} "
-                              f"(fields: {', '.join(names)})")
+                              f"(fields: {', '.join(fields)})")
     old = getattr(obj, path[0])
+    if dataclasses.is_dataclass(old):
+        if len(path) == 1:
+            raise TorchtrackError(f"config override {text!r}: {path[0]!r} is a nested config; set its fields "
+                                  f"({path[0]}.FIELD=VALUE)")
+        return dataclasses.replace(obj, **{path[0]: _assign(old, path[1:], raw, text)})
     if len(path) > 1:
-        if not dataclasses.is_dataclass(old):
-            raise TorchtrackError(f"config override {text!r}: {path[0]!r} is not a nested config")
-        value = _assign(old, path[1:], value, text)
-    elif isinstance(old, tuple) and isinstance(value, list):
-        value = tuple(value)
-    elif isinstance(old, float) and isinstance(value, int) and not isinstance(value, bool):
-        value = float(value)
+        raise TorchtrackError(f"config override {text!r}: {path[0]!r} is not a nested config")
+    value = _typed_value(raw, old, "None" in str(fields[path[0]].type), text)
     return dataclasses.replace(obj, **{path[0]: value})
+
+
+def _typed_value(raw: str, old, optional: bool, text: str):
+    """``raw`` parsed as JSON and checked against the type of the field's current value ``old``."""
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        if isinstance(old, str) or (old is None and optional):
+            return raw
+        raise TorchtrackError(f"config override {text!r}: {raw!r} is not a JSON value "
+                              f"(the field holds {type(old).__name__})") from None
+    if value is None and (optional or old is None):
+        return None
+    kinds = {bool: (bool,), int: (int,), float: (int, float), tuple: (list,), str: (str,)}
+    for kind, accepted in kinds.items():
+        if isinstance(old, kind) and not (kind is int and isinstance(old, bool)):
+            ok = isinstance(value, accepted) and not (kind in (int, float) and isinstance(value, bool))
+            if not ok:
+                break
+            return float(value) if kind is float else tuple(value) if kind is tuple else value
+    else:
+        if old is None and optional:
+            return value
+    raise TorchtrackError(f"config override {text!r}: {raw!r} does not fit the field, which holds "
+                          f"{type(old).__name__} ({old!r})")
 
 
 @dataclass(frozen=True)
