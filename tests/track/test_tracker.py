@@ -310,3 +310,41 @@ def test_a_winning_rival_takes_over_and_resumes_exactly(body_model, m1, camera, 
     rs = [plain.step(clip.depth[t]) for t in range(8)]
     assert plain.batch.streams[0].rival is None
     assert not any(bool(facing_differs(r.pose[3:4], rs[0].pose[3:4])[0]) for r in rs)
+
+
+def test_turned_lookup_adds_k_poses_turned_round(body_model, m1, small_db, camera, clip, monkeypatch):
+    """``init_lookup_yaws``: on the first frame (no track) the database is also queried as if seen
+    from a heading further round, which adds k poses; tracked frames add none. Features and
+    placement turn together, so the turned query of this camera-facing body answers with database
+    poses that, placed back, face the camera as the body does (measured: all 8 within 10 degrees
+    of it; a sign error in the turn would place them 90 or 180 degrees off)."""
+    import math
+
+    from torchtrack.track import fusion
+    from torchtrack.track import tracker_core as core
+    from torchtrack.track.continuity import wrap_angle
+    from torchtrack.track.features import camera_yaw
+
+    seen = []
+    place = fusion.replace_at_cloud
+
+    def spy(q, *args, **kwargs):
+        seen.append(q)
+        return place(q, *args, **kwargs)
+
+    monkeypatch.setattr(core.fu, "replace_at_cloud", spy)
+    counts = {}
+    for turns in ((), (math.pi / 2,)):
+        seen.clear()
+        tracker = Tracker(body_model, m1, small_db, camera, TrackerConfig(init_lookup_yaws=turns, lookup_every=1,
+                                                                          lookup_ratio=None))
+        tracker.step(clip.depth[0])
+        tracker.step(clip.depth[1])
+        counts[turns] = [q.shape[0] for q in seen]
+        if turns:  # hypotheses: k database poses, then the k turned ones, standing poses, twins
+            k = TrackerConfig().k
+            heading = wrap_angle(seen[0][k:2 * k, 3] - camera_yaw(camera))
+            assert int((heading.abs() < math.radians(30)).sum()) >= 6, heading
+    k = TrackerConfig().k
+    assert k <= counts[(math.pi / 2,)][0] - counts[()][0] <= 2 * k  # k turned poses (and some twins)
+    assert counts[(math.pi / 2,)][1] == counts[()][1]  # a tracked frame: no turned lookup

@@ -37,7 +37,8 @@ Per frame and stream (:meth:`BatchTracker.step`; streams are batched stage by st
 
 Lost track: no person in the frame gives ``lost=True``, confidence 0 and the last
 pose held, and drops the track: when somebody is seen again the tracker
-re-initialises from the database plus standing poses (facing the camera and turned
+re-initialises from the database (also queried as if seen from ``init_lookup_yaws``
+further round: recorded motion mostly faces the camera) plus standing poses (facing the camera and turned
 by ``init_yaws``) and, with ``reflect_init``, their depth-reflected twins (:mod:`.continuity`;
 the best of the other facing is refined too) with ``init_iterations``. The best refined start
 of the other facing is then tracked alongside for ``rival_frames`` frames (local optimisation
@@ -290,7 +291,28 @@ class BatchTracker:
                 sel = [i for i, o in enumerate(owner) if o == b]
                 out[b] = fu.best_distinct(res.indices[sel], res.distances[sel], res.poses[sel], cfg.k).to(
                     self.model.template)
+            fresh = [(b, rows[0]) for b, rows, _ in group if self.streams[b].pose is None]
+            if fresh and cfg.init_lookup_yaws:
+                for b, turned in self._turned_lookup(db, fresh, perms).items():
+                    out[b] = torch.cat([out[b], turned])
         clock.lap("lookup")
+        return out
+
+    def _turned_lookup(self, db, fresh: list, perms) -> dict:
+        """{b: (k', 31)} database poses for streams that (re-)initialise, queried as if the camera
+        looked from ``init_lookup_yaws`` further round (radians): a database of mostly camera-facing
+        motion then answers for a body seen side-on or from behind. Effector distances only (the
+        depth descriptor describes the camera-facing surface); the fusion scores decide."""
+        cfg = self.config
+        turns = torch.tensor(cfg.init_lookup_yaws, dtype=torch.float32)
+        pts = torch.stack([p for _, p in fresh]).float().repeat_interleave(turns.numel(), 0)
+        yaw = (torch.tensor([camera_yaw(self.streams[b].camera) for b, _ in fresh])[:, None] + turns).reshape(-1)
+        res = db.query_points(pts, yaw, k=cfg.k, permutations=perms, place=True)
+        out = {}
+        for j, (b, _) in enumerate(fresh):
+            sel = list(range(j * turns.numel(), (j + 1) * turns.numel()))
+            out[b] = fu.best_distinct(res.indices[sel], res.distances[sel], res.poses[sel], cfg.k).to(
+                self.model.template)
         return out
 
     def _local(self, active, obs) -> LocalResult | None:

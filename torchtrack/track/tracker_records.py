@@ -51,6 +51,9 @@ class TrackerConfig:
     #: headings (radians) of the extra standing poses tried on (re-)initialisation, besides facing
     #: the camera
     init_yaws: tuple[float, ...] = (1.5708, -1.5708, 3.1416)
+    #: on (re-)initialisation the database is also queried as if seen from these headings further
+    #: round (radians; k poses more for all of them together; (): off)
+    init_lookup_yaws: tuple[float, ...] = (1.5708, -1.5708)
     #: the constant-velocity prediction adds this fraction of the last frame's motion
     prediction_gain: float = 0.5
     #: depth is decimated to at most this width (pixels) before segmenting (None: full size)
