@@ -50,7 +50,7 @@ def test_track_real_kinect_frames(body_model, one_thread):
     print(f"\nreal Kinect v1 frames: {sum(lost)} of {len(lost)} lost; surface error p97 per frame "
           f"{', '.join(f'{v:.0f}' for v in p97)} mm (median {np.nanmedian(p97):.1f} mm)")
     # The frames are seconds apart (each one close to a re-acquisition) and upper-body only: the
-    # database lookup stands the unseen feet under the body (tracker._standing_feet); measured
+    # database lookup stands the unseen feet under the body (torchtrack.track.hypotheses.standing_feet); measured
     # 0 of 12 lost, median surface p97 49 mm (41-398 mm per frame).
     assert len(found) == len(files) and all(found)  # the person is segmented in every frame
     assert sum(lost) == 0

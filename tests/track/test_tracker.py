@@ -348,3 +348,29 @@ def test_turned_lookup_adds_k_poses_turned_round(body_model, m1, small_db, camer
     k = TrackerConfig().k
     assert k <= counts[(math.pi / 2,)][0] - counts[()][0] <= 2 * k  # k turned poses (and some twins)
     assert counts[(math.pi / 2,)][1] == counts[()][1]  # a tracked frame: no turned lookup
+
+
+def test_cli_track_set_reaches_the_tracker(body_model, m1, small_db, camera, clip, tmp_path):
+    """``torchtrack track --set FIELD=VALUE``: the run's tracker config carries the fields, the
+    tracked joints change with them, and a bad assignment is a usage error naming ``--set``."""
+    from torchtrack.cli import UsageError
+    from torchtrack.cli import track as cli
+    from torchtrack.sensor.depth_io import write_sequence
+
+    seq = write_sequence(tmp_path / "seq", clip.depth[:5], camera, fps=30.0)
+    actor_path = m1.save(tmp_path / "m1.actor.npz")
+    db_path = small_db.save(tmp_path / "m1.posedb.npz")
+    parser = argparse.ArgumentParser()
+    cli.add_parser(parser.add_subparsers())
+    common = ["track", str(seq), "--actor", str(actor_path), "--db", str(db_path), "--no-progress"]
+    joints = {}
+    for name, extra in (("plain", []), ("set", ["--set", "mode=local", "local_iterations=3"])):
+        args = parser.parse_args(common + ["--out", str(tmp_path / name)] + extra)
+        assert args.func(args) == 0
+        joints[name] = np.load(tmp_path / name / "tracking.npz", allow_pickle=False)["joints"]
+    cfg = cli._tracker_config(args, TrackerConfig)
+    assert (cfg.mode, cfg.local_iterations, cfg.threads) == ("local", 3, 1)
+    assert np.abs(joints["set"] - joints["plain"]).max() > 1e-3  # a local-only track differs (measured 0.03 m)
+    bad = parser.parse_args(common + ["--out", str(tmp_path / "bad"), "--set", "k=8.5"])
+    with pytest.raises(UsageError, match="--set.*k=8.5"):
+        bad.func(bad)

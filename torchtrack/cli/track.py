@@ -93,6 +93,9 @@ def add_parser(sub) -> None:
     p.add_argument("--stop", type=int, default=None, help="frame to stop before")
     p.add_argument("--threads", type=int, default=1, help="torch threads while tracking (default 1: the "
                                                           "tracker's tensors are small)")
+    p.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE",
+                   help="tracker settings (TrackerConfig fields, dotted for nested ones), e.g. rival_frames=0 "
+                        "flip_margin=0.01 fusion.free_space_weight=0.5")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--strict", action="store_true", help="stop at the first bad input frame (default: record it "
                                                           "as lost with its reason and carry on)")
@@ -168,7 +171,19 @@ def _settings(args, seq, body, db, start: int, stop: int) -> dict:
             "db": None if db is None else str(Path(args.db).resolve()),
             "db_fingerprint": None if db is None else fingerprint(db.poses, db.features, db.actor_checksum),
             "start": start, "stop": stop, "chunk": args.chunk, "threads": args.threads,
-            "mesh_every": args.mesh_every, "smooth": getattr(args, "smooth", "off")}
+            "mesh_every": args.mesh_every, "smooth": getattr(args, "smooth", "off"),
+            "tracker_set": list(getattr(args, "set", ()))}
+
+
+def _tracker_config(args, config_class):
+    """The tracker config of the run: ``--threads`` and the ``--set`` assignments."""
+    from ..errors import TorchtrackError
+    from ..track.tracker_records import with_overrides
+
+    try:
+        return with_overrides(config_class(threads=args.threads), getattr(args, "set", ()))
+    except TorchtrackError as e:
+        raise UsageError(f"--set: {e}") from None
 
 
 def _bones():
@@ -233,7 +248,7 @@ def run(args) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out} is a file, expected a folder")
-    tracker = create_tracker(args.tracker, model, actor, db, seq.camera, TrackerConfig(threads=args.threads))
+    tracker = create_tracker(args.tracker, model, actor, db, seq.camera, _tracker_config(args, TrackerConfig))
     store = RunStore(out, args.chunk)
     prog = _begin(store, _settings(args, seq, tracker.actor, db, args.start, stop), tracker, args.resume)
     from ..viz.cli_args import open_rerun

@@ -13,7 +13,7 @@ Per frame and stream (:meth:`BatchTracker.step`; streams are batched stage by st
 3. **Local optimisation** (:mod:`.local_opt`) from a constant-velocity prediction of the
    last pose (the prediction is only the initial guess): ``local_iterations`` damped
    Gauss-Newton iterations of the d_tau energy, shape fixed, all streams in one batch.
-4. **Features and lookup**: five geodesic extrema (:mod:`.geodesic`), labelled from their
+4. **Features and lookup** (:mod:`.hypotheses`): five geodesic extrema (:mod:`.geodesic`), labelled from their
    geodesic structure (and, while tracking, also by the last pose's end effectors),
    ambiguous sides queried with swapped labels; k database poses per stream, one faiss
    query for all streams sharing a database; with ``depth_rerank`` (and a database with
@@ -58,7 +58,6 @@ Shapes: B streams, H x W depth, J = 51 joints, P vertices, k hypotheses.
 from __future__ import annotations
 
 import logging
-import math
 from collections.abc import Sequence
 from dataclasses import replace
 
@@ -73,9 +72,8 @@ from ..sensor.camera import PinholeCamera
 from ..sensor.camera_pose import CameraPose, camera_pose_of, refresh_camera_pose
 from . import continuity as ct
 from . import fusion as fu
+from . import hypotheses as hy
 from . import local_opt as lo
-from .features import camera_yaw, effector_joint_points, side_swap_permutations
-from .geodesic import label_by_reference
 from .smoothing import OneEuroFilter, constant_velocity, unwrap_yaw
 from .tracker_records import (MODES, Candidate, LocalResult, Selection, StageClock, StageTimings, StreamState,
                               TrackerConfig, TrackResult)
@@ -251,69 +249,8 @@ class BatchTracker:
         return out
 
     def _lookup(self, active, obs, crops, clock: StageClock) -> dict:
-        """Placed database poses per stream: {b: (k', 31)}.
-
-        Each stream queries its structure-labelled extrema (with left/right swaps when a side
-        is ambiguous) and, while tracking, the same extrema labelled by the nearest end
-        effectors of its last pose (robust where the geodesic structure misleads, e.g. hands
-        above the head); one faiss query serves all streams sharing a database."""
-        cfg = self.config
-        queries: dict[int, list] = {}
-        for b in active:
-            s = self.streams[b]
-            mask, pts = crops[b]
-            found = fu.extrema_points(mask, pts, camera_yaw(s.camera), cfg.geodesic_max_pixels, cfg.geodesic_max_edge)
-            if found is None:
-                continue
-            if bool(mask[-1].any()):  # cut by the bottom border: the feet are not what the extrema found
-                found = (self._standing_feet(b, found[0], obs[b]), found[1])
-            rows = [found[0]]
-            if s.held is not None and s.pose is not None:
-                ref = s.space.to_model(effector_joint_points(s.held.joints[None])[0])
-                rows.append(found[0][label_by_reference(found[0], ref).order])
-            queries.setdefault(id(s.database), []).append((b, rows, found[1]))
-        clock.lap("features")
-        out = {}
-        for group in queries.values():
-            db = self.streams[group[0][0]].database
-            pts = torch.stack([r for _, rows, _ in group for r in rows]).float()
-            owner = [b for b, rows, _ in group for _ in rows]
-            yaw = torch.tensor([camera_yaw(self.streams[b].camera) for b in owner])
-            amb = any(a for _, _, a in group)
-            perms = side_swap_permutations() if (cfg.side_swaps and amb) else None
-            if cfg.depth_rerank and getattr(db, "descriptors", None) is not None and db.frame == "view":
-                clouds = [crops[b][1] for b in owner]
-                res = db.query_cloud(pts, clouds, yaw, k=cfg.k, permutations=perms,
-                                     candidates=cfg.rerank_candidates, place=True)
-            else:
-                res = db.query_points(pts, yaw, k=cfg.k, permutations=perms, place=True)
-            for b, _, _ in group:
-                sel = [i for i, o in enumerate(owner) if o == b]
-                out[b] = fu.best_distinct(res.indices[sel], res.distances[sel], res.poses[sel], cfg.k).to(
-                    self.model.template)
-            fresh = [(b, rows[0]) for b, rows, _ in group if self.streams[b].pose is None]
-            if fresh and cfg.init_lookup_yaws:
-                for b, turned in self._turned_lookup(db, fresh, perms).items():
-                    out[b] = torch.cat([out[b], turned])
-        clock.lap("lookup")
-        return out
-
-    def _turned_lookup(self, db, fresh: list, perms) -> dict:
-        """{b: (k', 31)} database poses for streams that (re-)initialise, queried as if the camera
-        looked from ``init_lookup_yaws`` further round (radians): a database of mostly camera-facing
-        motion then answers for a body seen side-on or from behind. Effector distances only (the
-        depth descriptor describes the camera-facing surface); the fusion scores decide."""
-        cfg = self.config
-        turns = torch.tensor(cfg.init_lookup_yaws, dtype=torch.float32)
-        pts = torch.stack([p for _, p in fresh]).float().repeat_interleave(turns.numel(), 0)
-        yaw = (torch.tensor([camera_yaw(self.streams[b].camera) for b, _ in fresh])[:, None] + turns).reshape(-1)
-        res = db.query_points(pts, yaw, k=cfg.k, permutations=perms, place=True)
-        out = {}
-        for j, (b, _) in enumerate(fresh):
-            sel = list(range(j * turns.numel(), (j + 1) * turns.numel()))
-            out[b] = fu.best_distinct(res.indices[sel], res.distances[sel], res.poses[sel], cfg.k).to(
-                self.model.template)
-        return out
+        """Placed database poses per stream: {b: (k', 31)} (:func:`.hypotheses.database_hypotheses`)."""
+        return hy.database_hypotheses(self.streams, active, obs, crops, self.config, self.model.template, clock)
 
     def _local(self, active, obs) -> LocalResult | None:
         """Local optimisation of the tracked streams from a constant-velocity prediction (None:
@@ -325,9 +262,10 @@ class BatchTracker:
             return None
         rivals = [b for b in tracked if self.streams[b].rival is not None]
         rows = tracked + rivals
-        pred = torch.stack([constant_velocity(p[None], None if before is None else before[None], cfg.prediction_gain)[0]
-                            for p, before in [(self.streams[b].pose, self.streams[b].before) for b in tracked]
-                            + [(self.streams[b].rival, self.streams[b].rival_before) for b in rivals]])
+        starts = ([(self.streams[b].pose, self.streams[b].before) for b in tracked]
+                  + [(self.streams[b].rival, self.streams[b].rival_before) for b in rivals])
+        pred = torch.stack([constant_velocity(q[None], None if before is None else before[None], cfg.prediction_gain)[0]
+                            for q, before in starts])
         tpl = lo.stack_templates([s.template for s in self.streams], rows)
         st = lo.gn_start(self.model, tpl, pred, cfg.local)
         st = lo.gn_iterate(self.model, tpl, st, [obs[b] for b in rows], cfg.local, cfg.local_iterations,
@@ -361,32 +299,6 @@ class BatchTracker:
         s.drop_rival()
         return won
 
-    def _standing_feet(self, b: int, points: torch.Tensor, obs: lo.Observation) -> torch.Tensor:
-        """Effector points (5, 3) with the two feet replaced by those of the standing rest pose
-        under the cloud, facing the camera: for a body cut by the bottom of the image, whose
-        lowest geodesic extrema lie on the cut, not on the feet (unobserved, so a prior)."""
-        rest = self.streams[b].template.rest_joints[0]
-        feet = [sk.JOINT_NAMES.index(n) for n in sk.END_EFFECTORS[3:]]
-        off = (rest[feet] - rest[0]).to(points)
-        yaw = camera_yaw(self.streams[b].camera)
-        c, s_ = math.cos(yaw), math.sin(yaw)
-        x, y = c * off[:, 0] - s_ * off[:, 1], s_ * off[:, 0] + c * off[:, 1]
-        out = points.clone()
-        out[3:, 0] = obs.centroid[0].to(points) + x
-        out[3:, 1] = obs.centroid[1].to(points) + y
-        out[3:, 2] = rest[feet, 2].to(points)
-        return out
-
-    def _standing(self, b: int, obs: lo.Observation) -> torch.Tensor:
-        """Standing calibration poses at the cloud (Y, 31), facing the camera and turned by the
-        ``init_yaws`` (radians; a person may re-enter the view side-on or from behind)."""
-        yaws = torch.tensor((0.0, *self.config.init_yaws), dtype=self.model.template.dtype)
-        q = named_poses.calibration_pose(dtype=self.model.template.dtype).expand(yaws.shape[0], -1).clone()
-        q[:, 3] = camera_yaw(self.streams[b].camera) + yaws
-        root = self.streams[b].template.rest_joints[0, 0]
-        q[:, :2] = obs.centroid[:2] - root[:2]
-        return q
-
     def _fuse(self, active, obs, hyps, local: LocalResult | None) -> list[Candidate]:
         """Hypotheses to refine, one :class:`Candidate` each.
 
@@ -401,7 +313,7 @@ class BatchTracker:
         for b in active:
             cand = [hyps[b]] if b in hyps and hyps[b].shape[0] else []
             if self.streams[b].pose is None and cfg.mode != "database":
-                cand.append(self._standing(b, obs[b]))
+                cand.append(hy.standing_poses(self.streams[b], obs[b], cfg.init_yaws, self.model.template.dtype))
             fresh_start = self.streams[b].pose is None
             if cand and ((fresh_start and cfg.reflect_init) or (not fresh_start and cfg.reflect_lookup)):
                 # front/back: see .continuity

@@ -176,21 +176,24 @@ def _typed_value(raw: str, old, optional: bool, text: str):
         value = json.loads(raw)
     except json.JSONDecodeError:
         if isinstance(old, str) or (old is None and optional):
-            return raw
+            return raw  # a bare word for a string field
         raise TorchtrackError(f"config override {text!r}: {raw!r} is not a JSON value "
                               f"(the field holds {type(old).__name__})") from None
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
     if value is None and (optional or old is None):
         return None
-    kinds = {bool: (bool,), int: (int,), float: (int, float), tuple: (list,), str: (str,)}
-    for kind, accepted in kinds.items():
-        if isinstance(old, kind) and not (kind is int and isinstance(old, bool)):
-            ok = isinstance(value, accepted) and not (kind in (int, float) and isinstance(value, bool))
-            if not ok:
-                break
-            return float(value) if kind is float else tuple(value) if kind is tuple else value
-    else:
-        if old is None and optional:
-            return value
+    if old is None and optional:
+        return value
+    if isinstance(old, bool) and isinstance(value, bool):
+        return value
+    if isinstance(old, int) and not isinstance(old, bool) and number and isinstance(value, int):
+        return value
+    if isinstance(old, float) and number:
+        return float(value)
+    if isinstance(old, tuple) and isinstance(value, list):
+        return tuple(value)
+    if isinstance(old, str) and isinstance(value, str):
+        return value
     raise TorchtrackError(f"config override {text!r}: {raw!r} does not fit the field, which holds "
                           f"{type(old).__name__} ({old!r})")
 
