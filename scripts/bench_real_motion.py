@@ -49,6 +49,9 @@ def main() -> None:
     ap.add_argument("--flip-margin", type=float, default=None, help="TrackerConfig.flip_margin, metres (A/B)")
     ap.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE",
                     help="TrackerConfig fields for both trackers, e.g. rival_frames=0 flip_margin=0.01 (A/B)")
+    ap.add_argument("--tracker-seeds", type=int, nargs="+", default=None,
+                    help="track every clip once per tracker seed (random pair samples); the tables average "
+                         "over them and give the spread of the seeds' means (seed_sd_mm)")
     ap.add_argument("--subjects", type=int, nargs="+", default=[131, 7],
                     help="CMU subjects of the clips (default the test subjects 131 and 7; a training subject, "
                          "e.g. 6, makes a validation run and is left out of the databases)")
@@ -65,7 +68,7 @@ def main() -> None:
                            reflect=None if args.reflect is None else tuple(args.reflect),
                            reflect_min_turn=args.reflect_min_turn, flip_margin=args.flip_margin,
                            local_free_space_weight=args.local_free_space_weight, tracker_overrides=tuple(args.set),
-                           subjects=tuple(args.subjects),
+                           subjects=tuple(args.subjects), tracker_seeds=None if args.tracker_seeds is None else tuple(args.tracker_seeds),
                            trackers=tuple(args.trackers), trials=None if args.trials is None else tuple(args.trials))
     res = run_real_motion(cfg, pictures=args.pictures)
     clips, joints = summary_tables(res)

@@ -58,3 +58,29 @@ def test_summary_tables_average_per_trial_and_joint():
     assert mean["trial"] == "mean" and math.isclose(mean["personalised_joint_mm"], np.mean([10, 20, 40]), abs_tol=0.05)
     head = next(j for j in joints if j["joint"] == "head")
     assert math.isclose(head["baseline_mm"], 40.0) and math.isclose(head["personalised_mm"], 23.3, abs_tol=0.05)
+
+
+def test_summary_tables_with_tracker_seeds_give_the_spread_of_the_seed_means():
+    rows = [{"trial": t, "actor": "M1", "tracker": "personalised", "tracker_seed": s, "joint_mm": v,
+             "joint_plain_mm": v, "surface_p97_mm": v, "lost_frames": lost, "per_joint_mm": {"head": v}}
+            for t, s, v, lost in (("a", 0, 10.0, 2), ("a", 1, 14.0, 0), ("b", 0, 30.0, 4), ("b", 1, 40.0, 2))]
+    cfg = RealMotionConfig(trackers=("personalised",), tracker_seeds=(0, 1))
+    clips, _ = summary_tables(RealMotionResult(cfg, rows))
+    a, mean = clips[0], clips[-1]
+    assert a["personalised_joint_mm"] == 12.0 and a["personalised_lost"] == 1.0  # lost frames per seed
+    assert math.isclose(a["personalised_seed_sd_mm"], np.std([10, 14], ddof=1), abs_tol=0.05)
+    # the seeds' means over both clips are 20 and 27
+    assert math.isclose(mean["personalised_seed_sd_mm"], np.std([20.0, 27.0], ddof=1), abs_tol=0.05)
+
+
+def test_failure_table_pairs_each_seed_run_with_its_clip_conditions():
+    from torchtrack.evaluate.real_motion import failure_table
+
+    rows = [{"trial": "a", "actor": "M1", "tracker": "personalised", "tracker_seed": s, "per_frame_joint_mm": e}
+            for s, e in ((0, [10.0, 30.0]), (1, [20.0, 50.0]))]
+    res = RealMotionResult(RealMotionConfig(trackers=("personalised",), tracker_seeds=(0, 1)), rows,
+                           conditions={"a/M1": {"crouch": [False, True]}})
+    table = {r["condition"]: r for r in failure_table(res)}
+    assert table["crouch"]["frames"] == 2  # one crouched frame per seed run
+    assert math.isclose(table["crouch"]["personalised_mm"], 40.0, abs_tol=1e-6)  # (30 + 50) / 2
+    assert math.isclose(table["crouch"]["personalised_other_mm"], 15.0, abs_tol=1e-6)

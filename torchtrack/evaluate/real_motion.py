@@ -88,6 +88,10 @@ class RealMotionConfig:
     flip_margin: float | None = None
     #: further ``TrackerConfig`` fields, "field=value" (:func:`torchtrack.track.tracker_records.with_overrides`)
     tracker_overrides: tuple[str, ...] = ()
+    #: every clip is tracked once per tracker seed (``TrackerConfig.seed``: the random pair and
+    #: cloud samples); the tables average over them and give the spread of the seeds' means.
+    #: None: once, with the seed of the tracker config (after ``tracker_overrides``)
+    tracker_seeds: tuple[int, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -186,8 +190,8 @@ def _databases(model: BodyModel, cfg: RealMotionConfig):
     return dbs, time.perf_counter() - t0
 
 
-def _track(kind: str, model, clip: RealClip, db, camera: PinholeCamera, cfg: RealMotionConfig
-           ) -> tuple[dict, torch.Tensor]:
+def _track(kind: str, model, clip: RealClip, db, camera: PinholeCamera, cfg: RealMotionConfig,
+           seed: int | None = None) -> tuple[dict, torch.Tensor]:
     """One tracker over one clip: (row of joint/surface errors (mm), lost frames, fps; the tracked
     joints (T, 51, 3) in the true world)."""
     from ..track.tracker import TrackerConfig, create_tracker
@@ -210,6 +214,8 @@ def _track(kind: str, model, clip: RealClip, db, camera: PinholeCamera, cfg: Rea
     if cfg.flip_margin is not None:
         tc = replace(tc, flip_margin=cfg.flip_margin)
     tc = with_overrides(tc, cfg.tracker_overrides)
+    if seed is not None:
+        tc = replace(tc, seed=seed)
     tracker = create_tracker(kind, model, actor, db, given, tc)
     T = clip.depth.shape[0]
     joints = torch.zeros(T, 51, 3)
@@ -266,8 +272,11 @@ def run_real_motion(cfg: RealMotionConfig = RealMotionConfig(), model: BodyModel
                     progress: bool = True, pictures: str | Path | None = None) -> RealMotionResult:
     """Track every held-out clip with every tracker (see the module docstring); with ``pictures``
     a folder gets one picture per clip of its worst frame."""
-    from .failure_modes import frame_conditions
     from tqdm.auto import tqdm
+
+    from ..track.tracker import TrackerConfig
+    from ..track.tracker_records import with_overrides
+    from .failure_modes import frame_conditions
 
     from .benchmark import BenchmarkConfig
 
@@ -276,18 +285,24 @@ def run_real_motion(cfg: RealMotionConfig = RealMotionConfig(), model: BodyModel
     camera = BenchmarkConfig(preset=cfg.preset, view=cfg.view).camera()
     dbs, build_s = _databases(model, cfg)
     out = RealMotionResult(cfg, db_build_s=build_s)
+    seeds = cfg.tracker_seeds or (None,)
+    default_seed = with_overrides(TrackerConfig(), cfg.tracker_overrides).seed
     clips = list(real_motion_clips(model, cfg, camera))
     for clip in tqdm(clips, desc="real motion", unit="clip", disable=not progress):
         tracked, mine = {}, []
         for kind in cfg.trackers:
             db = dbs["mean"] if kind == "baseline" else dbs[clip.actor]
-            errors, tracked[kind] = _track(kind, model, clip, db, camera, cfg)
-            row = {"trial": clip.trial, "subject": clip.subject, "actor": clip.actor, "tracker": kind,
-                   "treadmill": clip.treadmill, "min_body_pixels": int(clip.body.flatten(1).sum(1).min()), **errors}
-            out.rows.append(row)
-            mine.append(row)
-            log.info("%s %s %s: joints %.1f mm, surface p97 %.1f mm, lost %d", kind, clip.trial, clip.actor,
-                     row["joint_mm"], row["surface_p97_mm"], row["lost_frames"])
+            for i, seed in enumerate(seeds):
+                errors, joints = _track(kind, model, clip, db, camera, cfg, seed)
+                row = {"trial": clip.trial, "subject": clip.subject, "actor": clip.actor, "tracker": kind,
+                       "tracker_seed": default_seed if seed is None else seed, "treadmill": clip.treadmill,
+                       "min_body_pixels": int(clip.body.flatten(1).sum(1).min()), **errors}
+                out.rows.append(row)
+                if i == 0:
+                    tracked[kind] = joints
+                    mine.append(row)
+                log.info("%s %s %s seed %s: joints %.1f mm, surface p97 %.1f mm, lost %d", kind, clip.trial,
+                         clip.actor, seed, row["joint_mm"], row["surface_p97_mm"], row["lost_frames"])
         conds = frame_conditions(clip.joints, camera, cfg.fps)
         out.conditions[f"{clip.trial}/{clip.actor}"] = {k: v.tolist() for k, v in conds.items()}
         if pictures is not None:
@@ -297,9 +312,12 @@ def run_real_motion(cfg: RealMotionConfig = RealMotionConfig(), model: BodyModel
 
 
 def summary_tables(result: RealMotionResult) -> tuple[list[dict], list[dict]]:
-    """(per-clip rows: trial, then per tracker joint / surface / lost, mean over actors;
-    per-joint rows: joint, then per tracker the mean error over every clip), millimetres."""
+    """(per-clip rows: trial, then per tracker joint / surface / lost, mean over actors (and
+    tracker seeds; lost frames per seed), and with several seeds the standard deviation of the
+    seeds' mean joint errors; per-joint rows: joint, then per tracker the mean error over every
+    clip), millimetres."""
     rows, trackers = result.rows, result.config.trackers
+    seeds = sorted({r.get("tracker_seed", 0) for r in rows})
     trials = sorted({r["trial"] for r in rows})
     clips = []
     for trial in [*trials, "mean"]:
@@ -310,7 +328,10 @@ def summary_tables(result: RealMotionResult) -> tuple[list[dict], list[dict]]:
             row[f"{k}_joint_mm"] = round(float(np.mean([r["joint_mm"] for r in mine])), 1)
             row[f"{k}_plain_mm"] = round(float(np.mean([r["joint_plain_mm"] for r in mine])), 1)
             row[f"{k}_surface_mm"] = round(float(np.mean([r["surface_p97_mm"] for r in mine])), 1)
-            row[f"{k}_lost"] = int(sum(r["lost_frames"] for r in mine))
+            row[f"{k}_lost"] = round(sum(r["lost_frames"] for r in mine) / len(seeds), 1)
+            if len(seeds) > 1:
+                per_seed = [np.mean([r["joint_mm"] for r in mine if r.get("tracker_seed", 0) == s]) for s in seeds]
+                row[f"{k}_seed_sd_mm"] = round(float(np.std(per_seed, ddof=1)), 1)
         clips.append(row)
     names = list(rows[0]["per_joint_mm"]) if rows else []
     joints = [{"joint": j, **{f"{k}_mm": round(float(np.mean([r["per_joint_mm"][j] for r in rows
@@ -328,10 +349,13 @@ def failure_table(result: RealMotionResult) -> list[dict]:
     keys = [k for k in result.conditions]
     if not keys:
         return []
-    conds = {c: torch.tensor([f for k in keys for f in result.conditions[k][c]])
+    first = [r for r in result.rows if r["tracker"] == trackers[0]]
+    order = [(f"{r['trial']}/{r['actor']}", r.get("tracker_seed", 0)) for r in first]
+    conds = {c: torch.tensor([f for k, _ in order for f in result.conditions[k][c]])
              for c in result.conditions[keys[0]]}
     per_frame = {}
     for kind in trackers:
-        by_clip = {f"{r['trial']}/{r['actor']}": r["per_frame_joint_mm"] for r in result.rows if r["tracker"] == kind}
-        per_frame[kind] = 1e-3 * torch.tensor([e for k in keys for e in by_clip[k]], dtype=torch.float64)
+        by_run = {(f"{r['trial']}/{r['actor']}", r.get("tracker_seed", 0)): r["per_frame_joint_mm"]
+                  for r in result.rows if r["tracker"] == kind}
+        per_frame[kind] = 1e-3 * torch.tensor([e for key in order for e in by_run[key]], dtype=torch.float64)
     return error_breakdown(per_frame, conds)
