@@ -124,3 +124,80 @@ def forward_with_jacobian(m, shape, pose, idx=None):
     jv_shape, jj_shape = shape_terms(m, k, idx, shape.shape[-1], pose.dtype)
     v = kin.blend_skin(rest, transforms(m, k, joints0), rotating_weights(m, pose.dtype))
     return v, k.positions, jv_shape, jv_pose, jj_shape, jj_pose
+
+
+# ----------------------------------------------------------------------------------------------
+# Twins of the whole-mesh paths that bag sums (torchtrack.body.bags) replaced (issue #19): the
+# pose Jacobian by runs of consecutive vertices, the shape Jacobian coordinate-major, verbatim.
+
+def skin_segments(mask: torch.Tensor, overhead: float = 500.0) -> list[tuple[int, int, list[int]]]:
+    """Cut the vertices (mask (P, R) bool: their rotating influences) into runs of consecutive
+    vertices for the sparse mesh Jacobian: (start, end, joints: the union over the run). Runs of
+    equal influence sets first (about a thousand), then neighbours are merged greedily while that
+    lowers the estimated cost, ``overhead`` + vertices x joints per run (one product costs about
+    as much as 500 vertex-joint blocks of 4 x 93): about 20 runs of 2.4 joints per vertex on
+    average, against 17 for the dense product."""
+    segs: list[list[int]] = []  # [start, end, joint bits]
+    for v, row in enumerate(mask.tolist()):
+        bits = sum(1 << r for r, x in enumerate(row) if x)
+        if segs and segs[-1][2] == bits:
+            segs[-1][1] = v + 1
+        else:
+            segs.append([v, v + 1, bits])
+    cost = lambda a, b, bits: overhead + (b - a) * bits.bit_count()  # noqa: E731
+    gain = lambda x, y: cost(*x) + cost(*y) - cost(x[0], y[1], x[2] | y[2])  # noqa: E731
+    gains = [gain(segs[i], segs[i + 1]) for i in range(len(segs) - 1)]
+    while gains:
+        i = max(range(len(gains)), key=gains.__getitem__)
+        if gains[i] <= 0:
+            break
+        right = segs.pop(i + 1)
+        segs[i] = [segs[i][0], right[1], segs[i][2] | right[2]]
+        gains.pop(i)
+        if i < len(gains):
+            gains[i] = gain(segs[i], segs[i + 1])
+        if i > 0:
+            gains[i - 1] = gain(segs[i - 1], segs[i])
+    R = mask.shape[1]
+    return [(a, b, [r for r in range(R) if bits >> r & 1]) for a, b, bits in segs]
+
+
+def mesh_plan(segments: list[tuple[int, int, list[int]]], weights: torch.Tensor) -> tuple:
+    """Index tables of the whole-mesh Jacobian of :class:`BodyModel` for weights (P, R): entry vertices (E,)
+    and weights (E,) (run by run, vertex by vertex, joint by joint), the runs' joints (sum s,),
+    and per run (entry offset, vertices n, joints s, joint offset)."""
+    ev, ej, joints, spec = [], [], [], []
+    for a, b, js in segments:
+        spec.append((len(ev), b - a, len(js), len(joints)))
+        ev += [v for v in range(a, b) for _ in js]
+        ej += js * (b - a)
+        joints += js
+    ev_t, ej_t = torch.tensor(ev, device=weights.device), torch.tensor(ej, device=weights.device)
+    return ev_t, weights[ev_t, ej_t], torch.tensor(joints, device=weights.device), spec
+
+
+def mesh_pose_jacobian_runs(m, rest_v, H):
+    """Pose Jacobian (B, P, 93) of the whole mesh, rest_v (B|1, P, 3), blocks H (B, R, 4, 93), by
+    runs of consecutive vertices each multiplying only its joints' blocks."""
+    w = rotating_weights(m, H.dtype)
+    entry_vertex, entry_weight, joint_index, spec = mesh_plan(skin_segments(w != 0), w)
+    B = H.shape[0]
+    F = rest_v.index_select(1, entry_vertex)
+    F = torch.cat([F, torch.ones_like(F[..., :1])], -1) * entry_weight[:, None]  # (B|1, E, 4)
+    Hj = H.index_select(1, joint_index)
+    out = [F[:, e:e + n * s].reshape(F.shape[0], n, 4 * s) @ Hj[:, j:j + s].reshape(B, 4 * s, -1)
+           for e, n, s, j in spec]
+    return torch.cat(out, 1)
+
+
+def vertex_shape_jacobian_coordinate_major(m, R_rot, dt, S):
+    """d vertices / d shape (B, P, 3, S) of the whole mesh from the rotating joints' rotations
+    R_rot (B, R, 3, 3) and skinning-translation directions dt (B, R, 3 S), coordinate-major."""
+    B = R_rot.shape[0]
+    wT = rotating_weights(m, R_rot.dtype).T.contiguous()  # (R, P)
+    DT = m.shape_dirs[:S].to(R_rot.dtype).permute(2, 0, 1).contiguous()  # (3, S, P)
+    Rbar = (R_rot.reshape(B, -1, 9).transpose(1, 2) @ wT).view(B, 3, 3, 1, -1)  # (B, 3, 3, 1, P)
+    jv = (dt.transpose(1, 2) @ wT).view(B, 3, S, -1)
+    for c in range(3):
+        jv = torch.addcmul(jv, Rbar[:, :, c], DT[c])
+    return jv.permute(0, 3, 1, 2).contiguous()  # (B, P, 3, S)

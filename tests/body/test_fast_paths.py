@@ -103,7 +103,7 @@ def test_mesh_runs_cover_every_influence(body_model):
     """The sparse whole-mesh Jacobian's runs tile the vertices in order and hold every rotating
     influence of their vertices."""
     w = body_model.rotating_weights
-    segments = kin.skin_segments(w != 0)
+    segments = ref.skin_segments(w != 0)
     assert segments[0][0] == 0 and segments[-1][1] == w.shape[0]
     assert all(a[1] == b[0] for a, b in itertools.pairwise(segments))
     for start, end, joints in segments:

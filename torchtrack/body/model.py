@@ -11,6 +11,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
+from . import bags
 from . import kinematics as kin
 from . import skeleton as sk
 from .model_data import BodyModelData, load_body_model_data
@@ -228,6 +229,7 @@ class BodyModel(nn.Module):
         trans[[0, 1, 2], [0, 1, 2]] = 1.0  # d x / d root translation = I
         f = lambda a: a.to(device=device, dtype=dtype).contiguous()  # noqa: E731
         w = self._rotating_weights_only(dtype).to(device)
+        P = self.num_vertices
         return _Tables(
             angle_map=f(twist.reshape(-1, sk.NUM_DOF).T), K=f(K), K2=f(K @ K), axes=f(axes), twist=f(twist),
             jumps=[a.to(device) for a in kin.doubling_jumps(node_parent)],
@@ -238,7 +240,9 @@ class BodyModel(nn.Module):
             subtree=f(self.rotating_subtree), strict=f(self.strict_ancestor_rot), weights=w, weights_T=w.T.contiguous(),
             eye=torch.eye(4, dtype=dtype, device=device),
             skew=f(-eps.reshape(3, 9)), trans=f(trans), pick=f(pick),
-            trans6=f(torch.cat([torch.zeros_like(trans), -trans])), mesh_plan=None, dirs={}, subsets={})
+            trans6=f(torch.cat([torch.zeros_like(trans), -trans])), skin=bags.skin_bags(w),
+            regressor=bags.regressor_bags(self.regressor_vertices.to(device), f(self.regressor_weights), P),
+            normals=bags.normal_plan(self.faces.to(device), P), dirs={}, subsets={})
 
     def _pose(self, rest_joints: torch.Tensor, pose: torch.Tensor, fast: bool = False, small: bool = True) -> _Posing:
         """Kinematics and skinning transforms of rest joints (B, J, 3) posed by pose (B, 31): the
@@ -331,7 +335,7 @@ class BodyModel(nn.Module):
         if jacobian:
             H = self._pose_blocks(p, t)[0].reshape(B, -1, 4, 3 * sk.NUM_DOF)
             if vertex_ids is None:
-                jac = self._mesh_pose_jacobian(rest_vertices, H, t)
+                jac = self._mesh_pose_jacobian(bags.entry_features(t.skin, rest_vertices), H, t)
             elif B < _GROUPED_MIN_BATCH or pose.device.type != "cpu":  # one product with the skinning features
                 jac = kin.features_times(feats, H.reshape(B, -1, 3 * sk.NUM_DOF))
             else:
@@ -374,13 +378,20 @@ class BodyModel(nn.Module):
                               posed: bool = True) -> tuple[BodyOutput | None, BodyJacobian]:
         """``forward`` and ``jacobian`` in one pass that shares the kinematics (what a fitter needs)."""
         shape, pose = _broadcast(shape, pose)
-        rest = self.rest_vertices(shape)
-        joints0 = self.rest_joints(rest)
-        p = self._pose(joints0, pose, fast=True)
         t = self._tables(pose.dtype, pose.device)
-        jv_pose, jj_pose = self._pose_terms(rest, p, t, vertex_indices)
+        S = shape.shape[-1]  # rest_vertices(shape) as one product with the (3P, S) directions
+        rest = torch.addmm(self.template.view(-1, 1).to(shape.dtype), self._dirs_flat(t, S), shape.T).T.reshape(
+            shape.shape[0], -1, 3)
+        joints0 = bags.bag_sum(t.regressor, rest)  # = rest_joints(rest), one op
+        p = self._pose(joints0, pose, fast=True)
+        xw = bags.entry_features(t.skin, rest)
+        jv_pose, jj_pose = self._pose_terms(rest, p, t, vertex_indices, xw)
         jv_shape, jj_shape = self._shape_terms(p, t, vertex_indices, shape.shape[-1], pose.dtype)
-        out = self._skin(rest, joints0, p, normals) if posed else None
+        out = None
+        if posed:  # the same skinning as :meth:`skin`, by bag sums over the features of the Jacobian
+            v = bags.bag_sum(t.skin.homogeneous, p.transforms.transpose(-1, -2).reshape(pose.shape[0], -1, 3), xw)
+            n = bags.mesh_normals(v, t.normals) if normals else torch.zeros_like(v)
+            out = BodyOutput(v, n, p.kinematics.positions, p.kinematics.rotations)
         return out, BodyJacobian(jv_shape, jv_pose, jj_shape, jj_pose)
 
     def pose_jacobian_rest(self, rest_vertices: torch.Tensor, pose: torch.Tensor,
@@ -388,7 +399,9 @@ class BodyModel(nn.Module):
         """Pose-only derivatives for explicit rest meshes (B, P, 3) (shape terms are None)."""
         rest_vertices, pose = _broadcast(rest_vertices, pose)
         p = self._pose(self.rest_joints(rest_vertices), pose, fast=True)
-        jv, jj = self._pose_terms(rest_vertices, p, self._tables(pose.dtype, pose.device), vertex_indices)
+        t = self._tables(pose.dtype, pose.device)
+        jv, jj = self._pose_terms(rest_vertices, p, t, vertex_indices,
+                                  bags.entry_features(t.skin, rest_vertices) if vertex_indices is None else None)
         return BodyJacobian(None, jv, None, jj)
 
     def _rotating_weights_only(self, dtype) -> torch.Tensor:
@@ -430,14 +443,16 @@ class BodyModel(nn.Module):
         H = (K @ sub).view(B, R, 4, 3, -1)  # (B, R, 4, 3, 31)
         return H, omega, omega_x_g
 
-    def _pose_terms(self, rest_v: torch.Tensor, p: _Posing, t: _Tables, idx: torch.Tensor | None):
-        """d/d pose of vertices ``idx`` (B, V, 3, 31) (rest_v (B|1, P, 3) the whole rest mesh) and of
-        all joints (B, J, 3, 31), from the blocks of :meth:`_pose_blocks`."""
+    def _pose_terms(self, rest_v: torch.Tensor, p: _Posing, t: _Tables, idx: torch.Tensor | None,
+                    xw: torch.Tensor | None = None):
+        """d/d pose of vertices ``idx`` (B, V, 3, 31) (rest_v (B|1, P, 3) the whole rest mesh; xw its
+        :func:`bags.entry_features` for idx None) and of all joints (B, J, 3, 31), from the blocks of
+        :meth:`_pose_blocks`."""
         B, R, J = *p.transforms.shape[:2], p.kinematics.positions.shape[1]
         H, omega, omega_x_g = self._pose_blocks(p, t)
         H = H.reshape(B, -1, 4, 3 * sk.NUM_DOF)
         if idx is None:
-            jv = self._mesh_pose_jacobian(rest_v, H, t)
+            jv = self._mesh_pose_jacobian(xw, H, t)
         elif B < _GROUPED_MIN_BATCH or rest_v.device.type != "cpu":
             feats = kin.skin_features(t.weights.index_select(0, idx).T.contiguous(), rest_v.index_select(1, idx), 1.0)
             jv = kin.features_times(feats, H.reshape(B, -1, 3 * sk.NUM_DOF))
@@ -486,28 +501,26 @@ class BodyModel(nn.Module):
             t.subsets[key] = hit
         return hit[1]
 
-    def _mesh_pose_jacobian(self, rest_v: torch.Tensor, H: torch.Tensor, t: _Tables) -> torch.Tensor:
-        """Pose Jacobian (B, P, 93) of the whole mesh with the skin's sparsity: most vertices have one
-        or two rotating influences, so the mesh is cut into runs of consecutive vertices
-        (:func:`_skin_segments`) and each run multiplies only its joints' blocks of H (B, R, 4, 93);
-        the runs' products, in vertex order, are the Jacobian (no scatter pass over it)."""
-        if t.mesh_plan is None:
-            segments = self.__dict__.setdefault("_mesh_segments", kin.skin_segments(self.rotating_weights != 0))
-            t = t._replace(mesh_plan=kin.mesh_plan(segments, t.weights))
-            self.__dict__["_table_cache"][(t.weights.dtype, t.weights.device)] = t
-        entry_vertex, entry_weight, joint_index, spec = t.mesh_plan
-        B = H.shape[0]
-        F = rest_v.index_select(1, entry_vertex)
-        F = torch.cat([F, torch.ones_like(F[..., :1])], -1) * entry_weight[:, None]  # (B|1, E, 4)
-        Hj = H.index_select(1, joint_index)
-        out = [F[:, e:e + n * s].reshape(F.shape[0], n, 4 * s) @ Hj[:, j:j + s].reshape(B, 4 * s, -1)
-               for e, n, s, j in spec]
-        return torch.cat(out, 1)
+    def _mesh_pose_jacobian(self, xw: torch.Tensor, H: torch.Tensor, t: _Tables) -> torch.Tensor:
+        """Pose Jacobian (B, P, 93) of the whole mesh from its skinning features xw (B|1, 4E) and the
+        blocks H (B, R, 4, 93): vertex v's row is sum over its influences a and k of
+        (w_a [x; 1]_k) H[a, k], one bag sum (1.5 influences per vertex on average, against 17)."""
+        return bags.bag_sum(t.skin.homogeneous, H.reshape(H.shape[0], -1, H.shape[-1]), xw)
 
-    def _dirs_T(self, t: _Tables, S: int) -> torch.Tensor:
-        """Shape directions (3, S, P) of the first S components, coordinate-major (cached)."""
+    def _joint_dirs(self, t: _Tables, S: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rest-joint shape directions of the first S components (cached): (R, 3, S) of the rotating
+        joints and (J, 3, S) of all (regressed in the tables' dtype)."""
+        key = ("joints", S)
+        if key not in t.dirs:
+            D = self.shape_dirs[:S].to(t.weights.dtype)
+            dO = (self.joint_dirs[:S] if D.dtype == torch.float32 else self._regress(D)).permute(1, 2, 0)
+            t.dirs[key] = (dO.index_select(0, self.rotating).contiguous(), dO.contiguous())
+        return t.dirs[key]
+
+    def _dirs_flat(self, t: _Tables, S: int) -> torch.Tensor:
+        """Shape directions (3P, S) of the first S components, rows (vertex, coordinate) (cached)."""
         if S not in t.dirs:
-            t.dirs[S] = self.shape_dirs[:S].to(t.weights.dtype).permute(2, 0, 1).contiguous()
+            t.dirs[S] = self.shape_dirs[:S].to(t.weights.dtype).permute(1, 2, 0).reshape(-1, S).contiguous()
         return t.dirs[S]
 
     def _shape_terms(self, p: _Posing, t: _Tables, idx: torch.Tensor | None, S: int, dtype):
@@ -518,16 +531,20 @@ class BodyModel(nn.Module):
         linear in the rest joints; a joint sits at R_src o_j + t_src and a vertex at
         sum_a w_a (R_a x + t_a).
         """
-        D = self.shape_dirs[:S].to(dtype)  # (S, P, 3)
-        dO = self.joint_dirs[:S] if dtype == torch.float32 else self._regress(D)  # (S, J, 3)
+        dO_rot, dO = self._joint_dirs(t, S)  # (R, 3, S), (J, 3, S)
         B = p.transforms.shape[0]
         Rr = p.transforms[..., :3]
         Q = p.G.index_select(1, t.parent)[..., :3, :3] - Rr  # (B, R, 3, 3); the root's parent is I
-        dt = t.subtree @ (Q @ dO.index_select(1, self.rotating).permute(1, 2, 0)).reshape(B, -1, 3 * S)
-        dg = p.kinematics.rotations @ dO.permute(1, 2, 0) + dt.index_select(1, self.rotation_source).view(B, -1, 3, S)
+        dt = t.subtree @ (Q @ dO_rot).reshape(B, -1, 3 * S)
+        dg = p.kinematics.rotations @ dO + dt.index_select(1, self.rotation_source).view(B, -1, 3, S)
+        if idx is None:  # bag sums: [Rbar_v, dtbar_v] = sum_a w_a [R_a, dt_a] in one (a bag costs per entry,
+            # hardly per column), then Rbar_v D_v, one bag of 3 entries per row (v, i) of the (3P, S) directions
+            blend = bags.bag_sum(t.skin.blend, torch.cat([Rr.reshape(B, -1, 9), dt], -1))  # (B, P, 9 + 3S)
+            jv = bags.bag_sum(t.skin.shape_block, self._dirs_flat(t, S), blend[..., :9].reshape(B, -1))  # (B, 3P, S)
+            return jv.view(B, -1, 3, S).add_(blend[..., 9:].view(B, -1, 3, S)), dg
         # vertices, in coordinate-major layout (long rows): jv[i, s, v] = sum_c Rbar[v, i, c] D[c, s, v] + dt
-        wT = t.weights_T if idx is None else t.weights.index_select(0, idx).T.contiguous()  # (R, V)
-        DT = self._dirs_T(t, S) if idx is None else D.index_select(1, idx).permute(2, 0, 1)  # (3, S, V)
+        wT = t.weights.index_select(0, idx).T.contiguous()  # (R, V)
+        DT = self.shape_dirs[:S].to(dtype).index_select(1, idx).permute(2, 0, 1)  # (3, S, V)
         Rbar = (Rr.reshape(B, -1, 9).transpose(1, 2) @ wT).view(B, 3, 3, 1, -1)  # (B, 3, 3, 1, V)
         jv = (dt.transpose(1, 2) @ wT).view(B, 3, S, -1)
         for c in range(3):
@@ -566,8 +583,10 @@ class _Tables(NamedTuple):
     trans: torch.Tensor  # (3, 31) d point / d root translation
     trans6: torch.Tensor  # (6, 31) zeros above -trans
     pick: torch.Tensor  # (12, 3) rows 9-11: -identity
-    mesh_plan: tuple | None  # whole-mesh Jacobian runs (built on first use)
-    dirs: dict  # S -> shape directions (3, S, P) (filled on first use)
+    skin: bags.SkinBags  # bag plans of the skin weights (whole-mesh skinning and Jacobians)
+    regressor: bags.BagPlan  # joint regressor as bags over the vertices
+    normals: bags.NormalPlan  # vertex normals of the faces
+    dirs: dict  # S -> shape directions (3P, S); ("joints", S) -> joint directions (filled on first use)
     subsets: dict  # vertex subset key -> (ids, grouping plan) for the subset Jacobian (a few, filled on use)
 
 
