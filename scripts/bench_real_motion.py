@@ -2,7 +2,7 @@
 
     python scripts/bench_real_motion.py [--actors M1 M2 M3 F1 F2] [--seconds 4] [--view level]
                                         [--camera-unknown] [--db-size 20000] [--max-trials N]
-                                        [--pictures DIR]
+                                        [--pictures DIR] [--tracker-seeds 0 1 2]
 
 Clips: CMU subject 131 (../shared/data/cmu-mocap) and subject 7 (../shared/data/cmu-cc),
 never in a database (the databases are the default mix of procedural motion, the shipped
@@ -10,7 +10,9 @@ mocap pose set without those subjects, and the sampler). See
 :mod:`torchtrack.evaluate.real_motion`. Prints per-clip and per-joint tables and writes
 bench/real_motion.json (or --out); a table of the error per failure mode (crouching, side-on,
 arms against the torso, fast spins, joints out of the frame; :mod:`torchtrack.evaluate.failure_modes`);
-with --pictures one picture per clip of its worst frame.
+with --pictures one picture per clip of its worst frame. The tracker's random pair samples move a
+clip's error by several millimetres (see the README's session-7 figures): compare settings over
+several ``--tracker-seeds``.
 """
 
 from __future__ import annotations

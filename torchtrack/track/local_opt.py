@@ -102,9 +102,11 @@ class LocalOptConfig:
     num_cloud: int = 300
     #: pairs farther apart than tau (metres) are point-to-point, nearer ones point-to-plane (Eq. 4)
     tau: float = TAU
-    #: IRLS weights of the pair distances: "huber" with threshold ``delta`` (metres)
+    #: IRLS weights of the pair distances: "huber" with threshold ``delta`` (metres). Kinect v1
+    #: depth at 2.6 m comes in steps of about 2 cm (z^2 / (f b) / 8 with f = 580 px, b = 7.5 cm),
+    #: so a 3 cm threshold down-weighted inlier pairs; 5 cm was better on the validation clips
     robust: str = "huber"
-    delta: float = 0.03
+    delta: float = 0.05
     #: pairs farther apart than this (metres) are dropped
     max_distance: float = 0.25
     #: weights of the two directions (each direction's pair weights sum to its weight)
