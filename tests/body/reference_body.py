@@ -201,3 +201,66 @@ def vertex_shape_jacobian_coordinate_major(m, R_rot, dt, S):
     for c in range(3):
         jv = torch.addcmul(jv, Rbar[:, :, c], DT[c])
     return jv.permute(0, 3, 1, 2).contiguous()  # (B, P, 3, S)
+
+
+# ----------------------------------------------------------------------------------------------
+# Twins of the vertex-subset paths that bag sums and one-product Rodrigues replaced (issue #19,
+# pose_vertices): the subset pose Jacobian by groups of vertices with equal influence sets, and
+# the slot rotations elementwise, verbatim.
+
+def padded_slot_rotations(angles, K, K2, eye):
+    """Rodrigues rotations (B, n, 3, 3): I + sin(t) K + (1 - cos(t)) K^2."""
+    s = torch.sin(angles)[..., None, None]
+    cm = (1 - torch.cos(angles))[..., None, None]
+    return s * K + cm * K2 + eye
+
+
+def skin_groups(mask, overhead):
+    """Group vertices (mask (V, R) bool) for the grouped subset Jacobian: (joints, vertex rows) per group."""
+    sets = {}
+    for v, row in enumerate(mask.tolist()):
+        sets.setdefault(sum(1 << r for r, x in enumerate(row) if x), []).append(v)
+    groups = [[bits, verts] for bits, verts in sets.items()]
+    cost = lambda bits, n: overhead + n * bits.bit_count()  # noqa: E731
+    while len(groups) > 1:
+        gain, i, j = max((cost(a[0], len(a[1])) + cost(b[0], len(b[1])) - cost(a[0] | b[0], len(a[1]) + len(b[1])), i, j)
+                         for i, a in enumerate(groups) for j, b in enumerate(groups) if i < j)
+        if gain <= 0:
+            break
+        groups[i] = [groups[i][0] | groups[j][0], groups[i][1] + groups[j][1]]
+        del groups[j]
+    R = mask.shape[1]
+    return [([r for r in range(R) if bits >> r & 1], verts) for bits, verts in groups]
+
+
+def group_plan(groups, w):
+    """Entry rows and weights, the groups' joints, per group (entry offset, n, s, joint offset), inverse order."""
+    ev, ej, joints, spec, order = [], [], [], [], []
+    for js, verts in groups:
+        spec.append((len(ev), len(verts), len(js), len(joints)))
+        ev += [v for v in verts for _ in js]
+        ej += js * len(verts)
+        joints += js
+        order += verts
+    ev_t, ej_t = torch.tensor(ev), torch.tensor(ej)
+    inverse = torch.empty(len(order), dtype=torch.long)
+    inverse[torch.tensor(order, dtype=torch.long)] = torch.arange(len(order))
+    return ev_t, w[ev_t, ej_t], torch.tensor(joints), spec, inverse
+
+
+def subset_pose_jacobian_grouped(m, rest_v, H, ids):
+    """Pose Jacobian (B, V, 93) of vertices ids (V,) at rest positions rest_v (B|1, V, 3) from the
+    blocks H (B, R, 4, 93): each group of vertices multiplies only its joints' blocks."""
+    B = H.shape[0]
+    w = rotating_weights(m, H.dtype)[ids]
+    entry_vertex, entry_weight, joint_index, spec, inverse = group_plan(skin_groups(w != 0, 800.0 / min(B, 16)), w)
+    F = rest_v.index_select(1, entry_vertex)
+    F = torch.cat([F, torch.ones_like(F[..., :1])], -1) * entry_weight[:, None]  # (B|1, E, 4)
+    Hj = H.index_select(1, joint_index)  # (B, sum s, 4, 93)
+    if F.shape[0] == 1:
+        Hj = Hj.permute(1, 2, 0, 3).reshape(-1, B * H.shape[-1])
+        out = torch.cat([F[0, e:e + n * s].view(n, 4 * s) @ Hj[4 * j:4 * (j + s)] for e, n, s, j in spec])
+        out = out.index_select(0, inverse)
+        return out[None] if B == 1 else out.view(out.shape[0], B, -1).transpose(0, 1).contiguous()
+    out = [F[:, e:e + n * s].reshape(B, n, 4 * s) @ Hj[:, j:j + s].reshape(B, 4 * s, -1) for e, n, s, j in spec]
+    return torch.cat(out, 1).index_select(1, inverse)

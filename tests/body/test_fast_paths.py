@@ -157,3 +157,52 @@ def test_subset_grouping_cache_follows_ids_changed_in_place(body_model64):
         assert rel(out.jacobian, J) < 1e-12
         if step == 1:
             ids.copy_(torch.randperm(m.num_vertices, generator=gen)[:200])  # same storage, new values
+
+
+@pytest.mark.parametrize("seed", [50, 51, 52])
+@pytest.mark.parametrize("B", [1, 3, 8])
+def test_pose_vertices_bags_match_reference_seeds(body_model64, B, seed):
+    """pose_vertices of a tracking-sized vertex subset (the bag-sum subset Jacobian, one-product
+    Rodrigues) against the slow twin in float64: one body with B poses and B bodies, with and without
+    Jacobian, with normals; and the subset Jacobian against the grouped products it replaced."""
+    m = body_model64
+    gen = torch.Generator().manual_seed(seed)
+    shape, pose = torch.randn(B, 13, generator=gen, dtype=torch.float64), random_pose(B, gen)
+    ids = torch.randperm(m.num_vertices, generator=gen)[:600]
+    rest = m.rest_vertices(shape)
+    normals = kin.vertex_normals(rest, m.faces)
+    for body in (slice(0, 1), slice(None)):
+        rv, rn, rj = rest[body][:, ids], normals[body][:, ids], m.rest_joints(rest[body])
+        for jac in (True, False):
+            out = m.pose_vertices(rv, pose, ids, jacobian=jac, rest_joints=rj, rest_normals=rn)
+            v, n, k, T, J = ref.pose_vertices(m, rv, pose, ids, rj, rn, jacobian=jac)
+            for a, b in ((out.vertices, v), (out.normals, n), (out.kinematics.positions, k.positions),
+                         (out.kinematics.rotations, k.rotations), (out.transforms, T)):
+                assert rel(a, b) < 1e-12
+            assert (out.jacobian is None) if not jac else (out.jacobian.is_contiguous() and rel(out.jacobian, J) < 1e-12)
+        t = m._tables(pose.dtype, pose.device)
+        H = m._pose_blocks(m._pose(rj.expand(B, -1, -1), pose, fast=True), t)[0].reshape(B, -1, 4, 93)
+        grouped = ref.subset_pose_jacobian_grouped(m, rv, H, ids)
+        assert rel(m.pose_vertices(rv, pose, ids, jacobian=True, rest_joints=rj).jacobian.view(B, 600, 93), grouped) < 1e-12
+
+
+def test_slot_rotations_match_elementwise_rodrigues(body_model64):
+    """The one-product slot rotations of the small-batch kinematics equal the elementwise Rodrigues
+    formula they replaced, and are exact rotations (float64)."""
+    m = body_model64
+    gen = torch.Generator().manual_seed(53)
+    pose = random_pose(4, gen)
+    t = m._tables(pose.dtype, pose.device)
+    G = m._pose(m.shape_rest_joints(torch.zeros(4, 13, dtype=torch.float64)), pose, fast=True).G
+    slots = m.rotating_slots
+    valid = (slots >= 0)[..., None]
+    axes = torch.where(valid, m.unit_slot_axes(torch.float64)[slots.clamp_min(0)], 0.0).reshape(-1, 3)
+    twist = torch.where(valid, m.coupling[slots.clamp_min(0)].double(), 0.0).reshape(-1, 31)
+    K = kin.skew(axes)
+    E_ref = ref.padded_slot_rotations(pose @ twist.T, K, K @ K, torch.eye(3, dtype=torch.float64))
+    a = pose @ t.angle_map
+    sc = torch.cat([torch.sin(a), 1 - torch.cos(a)], 1)
+    E = torch.addmm(t.rodrigues_eye, sc, t.rodrigues).view(4, -1, 3, 3)
+    assert rel(E, E_ref) < 1e-14
+    assert rel(E @ E.transpose(-1, -2), torch.eye(3, dtype=torch.float64).expand_as(E)) < 1e-14
+    assert G.shape == (4, E.shape[1] + 1, 4, 4)

@@ -253,15 +253,6 @@ def ancestor_matrix(parents: tuple[int, ...]) -> torch.Tensor:
 # (log2 of the depth rounds instead of a loop over tree levels). Large batches keep
 # :func:`local_rotations` / :func:`forward_kinematics` (broadcast products are faster there).
 
-def padded_slot_rotations(angles: torch.Tensor, K: torch.Tensor, K2: torch.Tensor, eye: torch.Tensor) -> torch.Tensor:
-    """Rodrigues rotations (B, n, 3, 3) of angles (B, n) about axes given by their cross-product
-    matrices K (n, 3, 3) and K2 = K @ K: R = I + sin(t) K + (1 - cos(t)) K^2 (exact for unit axes;
-    a zero axis with angle 0, the padding of the slot tables, gives exactly I); eye (3, 3)."""
-    s = torch.sin(angles)[..., None, None]
-    cm = (1 - torch.cos(angles))[..., None, None]
-    return s * K + cm * K2 + eye
-
-
 def local_skin_transforms(L: torch.Tensor, o_rot: torch.Tensor, translation: torch.Tensor,
                           eye: torch.Tensor) -> torch.Tensor:
     """Homogeneous local skinning transforms (B, N + 1, 4, 4) of N nodes with a final identity (the
@@ -308,7 +299,7 @@ def doubling_jumps(parent: list[int]) -> list[torch.Tensor]:
 
 
 # ----------------------------------------------------------------------------------------------
-# Skinning by per-vertex features, and the groupings of the sparse pose Jacobians.
+# Skinning by per-vertex features.
 
 def skin_features(wT: torch.Tensor, points: torch.Tensor, last: float | None) -> torch.Tensor:
     """Per-vertex features (B, 4R, V) [w_a x; w_a] (``last`` = 1) or (B, 3R, V) [w_a x] (None) of
@@ -339,43 +330,3 @@ def features_times(feats: torch.Tensor, H: torch.Tensor) -> torch.Tensor:
 def stack_columns(S: torch.Tensor) -> torch.Tensor:
     """Transforms S (B, R, 3, c) side by side (B, 3, R c), columns ordered (a, k)."""
     return S.permute(0, 2, 1, 3).reshape(S.shape[0], 3, -1)
-
-
-def skin_groups(mask: torch.Tensor, overhead: float) -> list[tuple[list[int], list[int]]]:
-    """Group vertices (mask (V, R) bool: their rotating influences) for the sparse subset Jacobian:
-    (joints, vertex rows) per group. Equal influence sets first; then the two groups whose merge
-    (the union of their joints) lowers the estimated cost most, ``overhead`` + vertices x joints
-    per group, are merged while that helps."""
-    sets: dict[int, list[int]] = {}
-    for v, row in enumerate(mask.tolist()):
-        sets.setdefault(sum(1 << r for r, x in enumerate(row) if x), []).append(v)
-    groups = [[bits, verts] for bits, verts in sets.items()]
-    cost = lambda bits, n: overhead + n * bits.bit_count()  # noqa: E731
-    while len(groups) > 1:
-        gain, i, j = max((cost(a[0], len(a[1])) + cost(b[0], len(b[1])) - cost(a[0] | b[0], len(a[1]) + len(b[1])), i, j)
-                         for i, a in enumerate(groups) for j, b in enumerate(groups) if i < j)
-        if gain <= 0:
-            break
-        groups[i] = [groups[i][0] | groups[j][0], groups[i][1] + groups[j][1]]
-        del groups[j]
-    R = mask.shape[1]
-    return [([r for r in range(R) if bits >> r & 1], verts) for bits, verts in groups]
-
-
-def group_plan(groups: list[tuple[list[int], list[int]]], w: torch.Tensor) -> tuple:
-    """Index tables of the grouped subset Jacobian of :class:`BodyModel` for weights w (V, R): entry rows (E,)
-    and weights (E,) (group by group, vertex by vertex, joint by joint), the groups' joints (sum s,),
-    per group (entry offset, vertices n, joints s, joint offset), and the inverse (V,) of the
-    groups' vertex order."""
-    ev, ej, joints, spec, order = [], [], [], [], []
-    for js, verts in groups:
-        spec.append((len(ev), len(verts), len(js), len(joints)))
-        ev += [v for v in verts for _ in js]
-        ej += js * len(verts)
-        joints += js
-        order += verts
-    dev = w.device
-    ev_t, ej_t = torch.tensor(ev, device=dev), torch.tensor(ej, device=dev)
-    inverse = torch.empty(len(order), dtype=torch.long)
-    inverse[torch.tensor(order, dtype=torch.long)] = torch.arange(len(order))
-    return ev_t, w[ev_t, ej_t], torch.tensor(joints, device=dev), spec, inverse.to(dev)

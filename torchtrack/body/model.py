@@ -210,7 +210,12 @@ class BodyModel(nn.Module):
         valid = (slots >= 0)[..., None]
         axes = torch.where(valid, self.unit_slot_axes(torch.float64)[slots.clamp_min(0)], 0.0)  # (R, 3, 3)
         twist = torch.where(valid, self.coupling[slots.clamp_min(0)].double(), 0.0)  # (R, 3, 31)
-        K = kin.skew(axes.reshape(-1, 3))
+        K = kin.skew(axes.reshape(-1, 3)).reshape(-1, 9)  # (3R, 9)
+        n = K.shape[0]
+        # Rodrigues E_s = I + sin(t) K + (1 - cos(t)) K^2 for all slots as one product with [sin(t), 1 - cos(t)]
+        rod = torch.zeros(2 * n, n, 9, dtype=torch.float64)
+        rod[torch.arange(n), torch.arange(n)] = K
+        rod[n + torch.arange(n), torch.arange(n)] = (K.view(-1, 3, 3) @ K.view(-1, 3, 3)).reshape(-1, 9)
         R = slots.shape[0]
         parent = [-1] * R
         for members, par in self.skeleton_index.levels[1:]:
@@ -231,7 +236,9 @@ class BodyModel(nn.Module):
         w = self._rotating_weights_only(dtype).to(device)
         P = self.num_vertices
         return _Tables(
-            angle_map=f(twist.reshape(-1, sk.NUM_DOF).T), K=f(K), K2=f(K @ K), axes=f(axes), twist=f(twist),
+            angle_map=f(twist.reshape(-1, sk.NUM_DOF).T), rodrigues=f(rod.reshape(2 * n, -1)),
+            rodrigues_eye=f(torch.eye(3, dtype=torch.float64).reshape(-1).repeat(n)),
+            axes=f(axes), twist=f(twist),
             jumps=[a.to(device) for a in kin.doubling_jumps(node_parent)],
             last_slot=torch.tensor(last[:R], device=device),
             joint_node=torch.tensor(last[:R], device=device)[self.rotation_source],
@@ -260,7 +267,11 @@ class BodyModel(nn.Module):
         return self._kinematics(rest_joints, pose)[0]
 
     def _pose_small(self, rest_joints: torch.Tensor, pose: torch.Tensor, t: _Tables) -> _Posing:
-        E = kin.padded_slot_rotations(pose @ t.angle_map, t.K, t.K2, t.eye[:3, :3])  # (B, 3R, 3, 3)
+        # slot rotations (B, 3R, 3, 3) as one product with [sin(t), 1 - cos(t)] (B, 6R) (a zero axis
+        # with angle 0, the padding of the slot tables, gives exactly I)
+        a = pose @ t.angle_map
+        sc = torch.cat([torch.sin(a), 1 - torch.cos(a)], 1)
+        E = torch.addmm(t.rodrigues_eye, sc, t.rodrigues).view(pose.shape[0], -1, 3, 3)
         local = kin.local_skin_transforms(E, rest_joints.index_select(1, t.slot_joint), pose[:, :3], t.eye)
         G = kin.compose_to_root(local, t.jumps)  # (B, 3R + 1, 4, 4) global transforms of the slot nodes
         Sj = G.index_select(1, t.joint_node)[:, :, :3]  # (B, J, 3, 4): fixed joints follow their source
@@ -336,10 +347,8 @@ class BodyModel(nn.Module):
             H = self._pose_blocks(p, t)[0].reshape(B, -1, 4, 3 * sk.NUM_DOF)
             if vertex_ids is None:
                 jac = self._mesh_pose_jacobian(bags.entry_features(t.skin, rest_vertices), H, t)
-            elif B < _GROUPED_MIN_BATCH or pose.device.type != "cpu":  # one product with the skinning features
-                jac = kin.features_times(feats, H.reshape(B, -1, 3 * sk.NUM_DOF))
-            else:
-                jac = self._subset_pose_jacobian(rest_vertices, H, t, vertex_ids)
+            else:  # (with a Jacobian the features above always exist)
+                jac = self._subset_jacobian(feats, H, t, vertex_ids)
             jac = jac.view(B, V, 3, sk.NUM_DOF)
         return PosedVertices(v, n, p.kinematics, p.transforms, jac)
 
@@ -453,49 +462,44 @@ class BodyModel(nn.Module):
         H = H.reshape(B, -1, 4, 3 * sk.NUM_DOF)
         if idx is None:
             jv = self._mesh_pose_jacobian(xw, H, t)
-        elif B < _GROUPED_MIN_BATCH or rest_v.device.type != "cpu":
-            feats = kin.skin_features(t.weights.index_select(0, idx).T.contiguous(), rest_v.index_select(1, idx), 1.0)
-            jv = kin.features_times(feats, H.reshape(B, -1, 3 * sk.NUM_DOF))
         else:
-            jv = self._subset_pose_jacobian(rest_v.index_select(1, idx), H, t, idx)
+            feats = kin.skin_features(t.weights.index_select(0, idx).T.contiguous(), rest_v.index_select(1, idx), 1.0)
+            jv = self._subset_jacobian(feats, H, t, idx)
         # joint j: sum over rotating strict ancestors r of Omega_r x (g_j - g_r), + I for the translation
         g = p.kinematics.positions
         both = (t.strict @ torch.cat([omega, omega_x_g], 2).view(B, R, -1)).view(B, J, 6, -1)
         jj = (g @ t.skew).view(B, J, 3, 3) @ both[:, :, :3] - both[:, :, 3:] + t.trans
         return jv.view(B, -1, 3, sk.NUM_DOF), jj
 
-    def _subset_pose_jacobian(self, rest_v: torch.Tensor, H: torch.Tensor, t: _Tables,
-                              ids: torch.Tensor) -> torch.Tensor:
-        """Pose Jacobian (B, V, 93) of the vertices ``ids`` (V,) at rest positions rest_v (B|1, V, 3)
-        from the blocks H (B, R, 4, 93), with the skin's sparsity: the vertices are grouped by
-        their rotating influences (:func:`_skin_groups`) and each group multiplies only its joints'
-        blocks (about 1.6 influences per vertex against 17 joints). The grouping is cached per
-        ids (a slice of the same ids tensor hits the cache). CPU only: on a GPU the dense product
-        is cheap and the cache check would synchronise."""
-        B = H.shape[0]
-        entry_vertex, entry_weight, joint_index, spec, inverse = self._subset_plan(t, ids, B)
-        F = rest_v.index_select(1, entry_vertex)
-        F = torch.cat([F, torch.ones_like(F[..., :1])], -1) * entry_weight[:, None]  # (B|1, E, 4)
-        Hj = H.index_select(1, joint_index)  # (B, sum s, 4, 93)
-        if F.shape[0] == 1:  # one body: (n, 4s) @ (4s, B 93) per group, then back to (B, V, 93)
-            Hj = Hj.permute(1, 2, 0, 3).reshape(-1, B * H.shape[-1])
-            out = torch.cat([F[0, e:e + n * s].view(n, 4 * s) @ Hj[4 * j:4 * (j + s)] for e, n, s, j in spec])
-            out = out.index_select(0, inverse)
-            return out[None] if B == 1 else out.view(out.shape[0], B, -1).transpose(0, 1).contiguous()
-        out = [F[:, e:e + n * s].reshape(B, n, 4 * s) @ Hj[:, j:j + s].reshape(B, 4 * s, -1) for e, n, s, j in spec]
-        return torch.cat(out, 1).index_select(1, inverse)
+    def _subset_jacobian(self, feats: torch.Tensor, H: torch.Tensor, t: _Tables, ids: torch.Tensor) -> torch.Tensor:
+        """Pose Jacobian (B, V, 93) of the vertices ``ids`` (V,) from their skinning features feats
+        (B|1, 4R, V) (:func:`kinematics.skin_features`) and the blocks H (B, R, 4, 93).
 
-    def _subset_plan(self, t: _Tables, ids: torch.Tensor, B: int) -> tuple:
-        """The grouping of :meth:`_subset_pose_jacobian` for ids (V,) (CPU), cached by the ids'
-        storage and checked against a copy of their values (so an ids tensor changed in place
-        gets a new plan)."""
-        B = min(B, 16)
-        overhead = 800.0 / B  # per product, in vertex-joint blocks (whose cost grows with B)
-        key = (ids.data_ptr(), ids.numel(), ids.stride(0), B)
+        On the CPU one bag sum with the skin's sparsity (vertex v's row is sum over its rotating
+        influences a and k of (w_a [x; 1]_k) H[a, k]: about 2.3 influences per tracking vertex
+        against 17), its weights picked straight out of the features; its plan is cached per ids
+        (:meth:`_subset_bags`). Elsewhere one dense product with the features (cheap on a GPU,
+        where the cache check would synchronise)."""
+        B = H.shape[0]
+        H = H.reshape(B, -1, H.shape[-1])
+        if feats.device.type != "cpu":
+            return kin.features_times(feats, H)
+        plan, flat = self._subset_bags(t, ids)
+        return bags.bag_sum(plan, H, feats.reshape(feats.shape[0], -1).index_select(1, flat))
+
+    def _subset_bags(self, t: _Tables, ids: torch.Tensor) -> tuple[bags.BagPlan, torch.Tensor]:
+        """Bag plan of the subset Jacobian for ids (V,) (CPU): entries (v, a, k) over the rows 4 a + k
+        of H, and where their weights sit in the flattened (4R, V) features ((4 a + k) V + v).
+        Cached by the ids' storage and checked against a copy of their values (so an ids tensor
+        changed in place gets a new plan)."""
+        key = (ids.data_ptr(), ids.numel(), ids.stride(0))
         hit = t.subsets.get(key)
         if hit is None or not torch.equal(hit[0], ids):
-            w = t.weights.index_select(0, ids)
-            hit = (ids.clone(), kin.group_plan(kin.skin_groups(w != 0, overhead), w))
+            V, R = ids.shape[0], t.weights.shape[1]
+            vertex, joint = (t.weights.index_select(0, ids) != 0).nonzero(as_tuple=True)  # vertex-major
+            row = (joint[:, None] * 4 + torch.arange(4, device=ids.device)).reshape(-1)  # (4E,) rows 4 a + k
+            vertex = vertex.repeat_interleave(4)  # sorted: the plan keeps this order
+            hit = (ids.clone(), (bags.bag_plan(vertex, row, None, V, 4 * R), row * V + vertex))
             if len(t.subsets) >= 8:
                 t.subsets.pop(next(iter(t.subsets)))
             t.subsets[key] = hit
@@ -557,7 +561,6 @@ _SMALL_BATCH = 64  # up to this many poses, the few-op forward kinematics of _po
 _FEATURE_MAX = 1 << 14  # up to this many posed vertices B V of B bodies without Jacobian, skin by features
 # (one body's features serve any number of poses in one (3B, 4R) @ (4R, V) product: 3.7x faster than
 # blending at 256 poses x 1,510 vertices, one thread)
-_GROUPED_MIN_BATCH = 4  # from this many poses, a vertex subset's Jacobian uses the influence groups
 
 
 class _Tables(NamedTuple):
@@ -565,8 +568,8 @@ class _Tables(NamedTuple):
     with zero axes and zero coupling: a padded slot is exactly the identity)."""
 
     angle_map: torch.Tensor  # (31, 3R): slot angles = pose @ angle_map
-    K: torch.Tensor  # (3R, 3, 3) cross-product matrices of the slot axes
-    K2: torch.Tensor  # (3R, 3, 3) K @ K
+    rodrigues: torch.Tensor  # (6R, 27R) block rows K_s (sin part), then K_s^2 (1 - cos part), K_s = [a_s]x
+    rodrigues_eye: torch.Tensor  # (27R,) I per slot, flattened
     axes: torch.Tensor  # (R, 3, 3) unit axis of slot k of joint r in row k (zero: padding)
     twist: torch.Tensor  # (R, 3, 31) coupling of slot k of joint r
     jumps: list  # pointer-doubling ancestor tables (3R + 1,) each, over the slot nodes
@@ -587,7 +590,7 @@ class _Tables(NamedTuple):
     regressor: bags.BagPlan  # joint regressor as bags over the vertices
     normals: bags.NormalPlan  # vertex normals of the faces
     dirs: dict  # S -> shape directions (3P, S); ("joints", S) -> joint directions (filled on first use)
-    subsets: dict  # vertex subset key -> (ids, grouping plan) for the subset Jacobian (a few, filled on use)
+    subsets: dict  # vertex subset key -> (ids, (bag plan, feature positions)) of the subset Jacobian (a few)
 
 
 class _Posing(NamedTuple):
