@@ -374,3 +374,55 @@ def test_cli_track_set_reaches_the_tracker(body_model, m1, small_db, camera, cli
     bad = parser.parse_args(common + ["--out", str(tmp_path / "bad"), "--set", "k=8.5"])
     with pytest.raises(UsageError, match="--set.*k=8.5"):
         bad.func(bad)
+
+
+def _refined_candidates(body_model, m1, small_db, camera, clip, monkeypatch, config):
+    """The candidates the refinement gets on frame 1 (tracked, with a lookup) of ``clip``."""
+    from torchtrack.track import tracker_core as core
+
+    seen = []
+    refine = core.BatchTracker._refine
+
+    def spy(self, obs, cands, local):
+        seen.append(list(cands))
+        return refine(self, obs, cands, local)
+
+    monkeypatch.setattr(core.BatchTracker, "_refine", spy)
+    tracker = Tracker(body_model, m1, small_db, camera, replace(config, lookup_every=1, lookup_ratio=None))
+    tracker.step(clip.depth[0])
+    tracker.step(clip.depth[1])
+    return seen[1]
+
+
+def test_the_refinement_gets_the_best_of_each_kind(body_model, m1, small_db, camera, clip, monkeypatch):
+    """On a tracked frame with a lookup, the local result, the best whole-body database pose and the
+    best per-limb hypothesis (the local result with one limb from a database pose) are all refined
+    and the refined scores decide. A per-limb hypothesis must not take the whole-body challenger's
+    place: with it in that place, a track that has gone wrong could not be recovered by a database
+    pose (measured on a held-out dribbling clip: 44 -> 74 mm)."""
+    from torchtrack.track.fusion import LIMB_DOFS
+
+    cfg = TrackerConfig()
+    cands = _refined_candidates(body_model, m1, small_db, camera, clip, monkeypatch,
+                                replace(cfg, fusion=replace(cfg.fusion, limb_candidates=1)))
+    local = [c for c in cands if c.kind == "local"]
+    others = [c for c in cands if c.kind == "database"]
+    assert len(local) == 1 and len(others) >= 2
+    limb = {d for dofs in LIMB_DOFS.values() for d in dofs}
+    rest = [d for d in range(sk.NUM_DOF) if d not in limb and d >= 3]  # not the placement, not a limb
+    same_rest = [bool(torch.allclose(c.pose[rest], local[0].pose[rest])) for c in others]
+    assert any(same_rest), "no per-limb hypothesis was refined"
+    assert not all(same_rest), "no whole-body database pose was refined"
+
+
+@pytest.mark.parametrize("keep_local", [True, False])
+def test_the_local_result_is_refined_when_a_database_pose_wins(body_model, m1, small_db, camera, clip,
+                                                                monkeypatch, keep_local):
+    """``fusion.keep_local``: a database pose that wins the unrefined scoring (forced here by a switch
+    margin of -1 m against the local result) does not drop the local result from the refinement."""
+    cfg = TrackerConfig()
+    cands = _refined_candidates(body_model, m1, small_db, camera, clip, monkeypatch,
+                                replace(cfg, fusion=replace(cfg.fusion, switch_margin=-1.0, keep_local=keep_local)))
+    kinds = [c.kind for c in cands]
+    assert kinds[0] == "database"  # the winner of the unrefined scoring comes first
+    assert ("local" in kinds) == keep_local

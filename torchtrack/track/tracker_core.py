@@ -305,9 +305,11 @@ class BatchTracker:
         Database poses (and, without a track, a standing pose) are re-placed at the cloud
         and scored; with the local result they compete for the best score per stream (the
         local result wins within ``switch_margin``). With ``fusion.refine_challenger`` the
-        best database pose is refined as well when the local result wins, and the refined
-        scores decide (a local minimum is left as soon as a database pose explains the
-        frame better after the same refinement)."""
+        best of each kind is refined on a tracked frame: the local result (also when a database
+        pose wins the unrefined scoring, ``fusion.keep_local``), the best whole-body database
+        pose and the best per-limb hypothesis, and the refined scores decide (a local minimum
+        is left as soon as a database pose explains the frame better after the same
+        refinement)."""
         cfg = self.config
         poses, stream, twins = [], [], {}
         for b in active:
@@ -352,6 +354,8 @@ class BatchTracker:
                 q, sc, st = torch.cat([q, cq]), torch.cat([sc, csc]), torch.cat([st, cst])
                 rows = torch.cat([rows, torch.full((cq.shape[0],), -1, dtype=torch.long)])
         is_local = rows >= 0
+        composite = torch.zeros_like(is_local)
+        composite[n_db:][~is_local[n_db:]] = True  # the per-limb hypotheses (after the local rows)
         pen = self._flip_penalty(q, st)
         pick = fu.select_best(sc + pen, st, is_local, self.num_streams, cfg.fusion.switch_margin)
         fresh = ~is_local
@@ -362,9 +366,14 @@ class BatchTracker:
             if picks[0] >= 0 and s.pose is None and cfg.reflect_init:  # the best of the other facing too
                 away = fresh & ct.facing_differs(q[:, 3], q[picks[0], 3])
                 picks += fu.best_of_stream(sc, st, b, 1, allowed=away)
-            elif picks[0] >= 0 and is_local[picks[0]] and cfg.fusion.refine_challenger:
-                # ranked with the facing prior: a flipped twin must not take the challenger's place
-                picks += fu.best_of_stream(sc + pen, st, b, 1, allowed=fresh)
+            elif picks[0] >= 0 and s.pose is not None and cfg.fusion.refine_challenger:
+                # the best of each kind is refined and the refined scores decide: the local result,
+                # the best whole-body database pose (ranked with the facing prior: a flipped twin
+                # must not take a challenger's place) and the best per-limb hypothesis
+                if cfg.fusion.keep_local or is_local[picks[0]]:
+                    picks += fu.best_of_stream(sc, st, b, 1, allowed=is_local)
+                picks += fu.best_of_stream(sc + pen, st, b, 1, allowed=fresh & ~composite)
+                picks += fu.best_of_stream(sc + pen, st, b, 1, allowed=composite)
             if b in twins:
                 picks.append(twins[b])
             for i in dict.fromkeys(picks):  # distinct, in order
