@@ -99,7 +99,8 @@ def test_mkv_corrupt_and_truncated(tmp_path, mkv):
 
 @pytest.fixture(scope="module")
 def rs_recording(tmp_path_factory):
-    pytest.importorskip("pyrealsense2", reason="the realsense extra (pyrealsense2) is not installed")
+    pytest.importorskip("pyrealsense2", reason="the realsense extra (pyrealsense2) is not installed or cannot load (libusb-1.0)",
+                        exc_type=ImportError)
     from torchtrack.sensor.sources.realsense import write_realsense_recording
 
     camera = PinholeCamera(fx=290.123456, fy=290.654321, cx=159.37, cy=119.81, width=320, height=240)

@@ -13,7 +13,8 @@ def recorded(tmp_path_factory, body_model):
     """A rendered clip of M1 as a sequence folder and as a RealSense .db3 recording (same depth
     units, intrinsics exactly representable in float32, no extrinsics in either), an actor and
     a small database saved beside them."""
-    pytest.importorskip("pyrealsense2", reason="the realsense extra (pyrealsense2) is not installed")
+    pytest.importorskip("pyrealsense2", reason="the realsense extra (pyrealsense2) is not installed or cannot load (libusb-1.0)",
+                        exc_type=ImportError)
     from torchtrack.body import Actor
     from torchtrack.sensor.camera import BENCHMARK_EYE, BENCHMARK_TARGET, camera_preset, look_at
     from torchtrack.sensor.depth_io import write_sequence
