@@ -125,7 +125,8 @@ class FusionConfig:
     #: per-limb hypotheses: the local result with one limb (an arm or a leg) taken from each of
     #: the ``limb_candidates`` best-scored database poses (0: whole-body hypotheses only). The
     #: best of them is refined beside the whole-body challenger (see ``refine_challenger``); 1 and 2
-    #: were neutral on the validation clips (39.2 / 39.7 against 39.6 mm over three seeds)
+    #: were neutral on the validation clips (39.2 / 39.7 against 39.6 mm over three seeds), 1 mixed
+    #: on the test clips (better with the camera known, worse unknown; README, session 8)
     limb_candidates: int = 0
 
 

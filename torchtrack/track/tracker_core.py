@@ -338,13 +338,14 @@ class BatchTracker:
             posed = lo.pose_body(self.model, tpl, q, vertex_slice=cfg.fusion.num_vertices)
             q, shift = fu.replace_at_cloud(q, posed, st, obs, cfg.fusion.num_vertices)
             sc = fu.score_hypotheses(posed.shifted(shift), st, obs, cfg.fusion, self.vertex_spacing).score
-        n_db = q.shape[0]
+        n_db = n_plain = q.shape[0]  # database rows; then the local rows, then the per-limb hypotheses
         rows = torch.full((n_db,), -1, dtype=torch.long)
         if local is not None:
             tracked, ls = local.streams, local.state
             lst = torch.tensor(tracked, dtype=torch.long)
             q, sc, st = torch.cat([q, ls.poses]), torch.cat([sc, local.scores]), torch.cat([st, lst])
             rows = torch.cat([rows, torch.arange(len(tracked))])
+            n_plain = q.shape[0]
             cq, cst = fu.limb_hypotheses(q[:n_db], sc[:n_db], st[:n_db], tracked, ls.poses,
                                          cfg.fusion.limb_candidates)
             if cq.shape[0]:
@@ -354,8 +355,7 @@ class BatchTracker:
                 q, sc, st = torch.cat([q, cq]), torch.cat([sc, csc]), torch.cat([st, cst])
                 rows = torch.cat([rows, torch.full((cq.shape[0],), -1, dtype=torch.long)])
         is_local = rows >= 0
-        composite = torch.zeros_like(is_local)
-        composite[n_db:][~is_local[n_db:]] = True  # the per-limb hypotheses (after the local rows)
+        composite = torch.arange(q.shape[0]) >= n_plain
         pen = self._flip_penalty(q, st)
         pick = fu.select_best(sc + pen, st, is_local, self.num_streams, cfg.fusion.switch_margin)
         fresh = ~is_local
@@ -370,7 +370,7 @@ class BatchTracker:
                 # the best of each kind is refined and the refined scores decide: the local result,
                 # the best whole-body database pose (ranked with the facing prior: a flipped twin
                 # must not take a challenger's place) and the best per-limb hypothesis
-                if cfg.fusion.keep_local or is_local[picks[0]]:
+                if cfg.fusion.keep_local:  # adds nothing when the local result won: it is picks[0]
                     picks += fu.best_of_stream(sc, st, b, 1, allowed=is_local)
                 picks += fu.best_of_stream(sc + pen, st, b, 1, allowed=fresh & ~composite)
                 picks += fu.best_of_stream(sc + pen, st, b, 1, allowed=composite)
