@@ -213,3 +213,80 @@ def test_constant_velocity_and_unwrap():
     q = torch.zeros(1, 31)
     q[0, 3] = 3.0 + 2 * math.pi
     assert abs(float(unwrap_yaw(q, torch.zeros(1, 31))[0, 3]) - 3.0) < 1e-5
+
+
+
+def test_arm_priors_match_autograd(gen):
+    """The priors' gradient and Hessian diagonal against autograd of their energy (float64); the
+    neutral arm pose is the documented one."""
+    cfg = lo.LocalOptConfig(prior=3e-5, neutral_prior=1e-4)
+    q, ref = _random_pose(gen, 3).double(), _random_pose(gen, 3).double()
+    h, g = lo._prior_terms(q, ref, cfg)
+    x = q.clone().requires_grad_(True)
+    lo._prior_energy(x, ref, cfg).sum().backward()
+    assert torch.allclose(g, x.grad, rtol=1e-12, atol=1e-15)
+    hess = torch.autograd.functional.hessian(lambda y: lo._prior_energy(y[None], ref[:1], cfg).sum(), q[0])
+    assert torch.allclose(hess, torch.diag(h), atol=1e-15)
+    assert float(h[11:21].min()) == pytest.approx(1e-4 + 3e-5) and float(h[21:].max()) == pytest.approx(3e-5)
+    neutral = lo.neutral_arms(torch.float64)
+    for side in ("l", "r"):
+        for name, deg in lo.NEUTRAL_ARM_DEGREES.items():
+            joint, dof = name.split("_")
+            assert float(neutral[sk.dof_index(f"{joint}_{side}_{dof}")]) == pytest.approx(math.radians(deg))
+    assert float(neutral[:11].abs().sum() + neutral[21:].abs().sum()) == 0.0
+    off = lo.LocalOptConfig(neutral_prior=0.0)
+    assert torch.equal(lo._prior_energy(q, ref, off), 0.5 * off.prior * ((q - ref)[:, 4:] ** 2).sum(1))
+
+
+def _render_observation(body_model, actor, pose, camera):
+    from torchtrack.sensor.render import render_depth
+
+    depth = render_depth(body_model.pose_rest(actor.rest_vertices[None], pose).vertices, body_model.faces,
+                         camera).depth[0]
+    return fu.build_observation(depth, camera, (depth > 0).numpy(), lo.SpaceMap.identity(),
+                                torch.Generator().manual_seed(0), 2500)[0]
+
+
+def test_a_hidden_arm_goes_to_the_neutral_pose_and_a_seen_one_stays(body_model, template, camera):
+    """Rendered ground truth. Side-on (yaw 90 deg) the left arm is behind the body: started folded
+    back, it stays there without the neutral prior (no data moves it) and comes down towards the
+    neutral pose with it, the seen arm held by the data either way. Facing the camera with raised
+    arms, started at the truth: the default prior moves the hands by at most about a centimetre."""
+    actor, _, tpl = template
+    hand_l, hand_r = sk.JOINT_NAMES.index("hand_l"), sk.JOINT_NAMES.index("hand_r")
+    on, off = lo.LocalOptConfig(), lo.LocalOptConfig(neutral_prior=0.0)
+    assert on.neutral_prior > 0
+
+    def run(cfg, start, observation):
+        res = lo.gauss_newton(body_model, tpl, start, [observation], cfg, iterations=10)
+        return res.poses[0], lo.pose_body(body_model, tpl, res.poses).joints[0]
+
+    q = named_poses.calibration_pose()
+    q[0, 3] = math.pi / 2
+    obs = _render_observation(body_model, actor, q, camera)
+    posed = lo.pose_body(body_model, tpl, q)
+    seen = lo.visible_mask(posed.vertices[0], posed.normals[0], obs, on.occlusion_tol)
+    arm_l = body_model.dense_weights[tpl.ids][:, [sk.JOINT_NAMES.index(n) for n in ("upperarm_l", "lowerarm_l",
+                                                                                      "hand_l")]].sum(1) > 0.5
+    assert float(seen[arm_l].float().mean()) < 0.25  # the premise: the left arm is hidden
+    q0 = q.clone()
+    q0[0, sk.dof_index("elbow_l_flex")], q0[0, sk.dof_index("shoulder_l_flex")] = math.radians(120), math.radians(-40)
+    truth = body_model.pose_rest(actor.rest_vertices[None], q).joints[0]
+    neutral = lo.neutral_arms()[11:16]
+    start_gap = float((q0[0, 11:16] - neutral).norm())
+    off_q, off_j = run(off, q0, obs)
+    on_q, on_j = run(on, q0, obs)
+    assert float((off_q[11:16] - neutral).norm()) > 0.9 * start_gap  # no data: the arm stays put
+    assert float((on_q[11:16] - neutral).norm()) < 0.75 * start_gap
+    assert float((on_j[hand_l] - truth[hand_l]).norm()) < 0.5 * float((off_j[hand_l] - truth[hand_l]).norm())
+    assert float((on_j[hand_r] - truth[hand_r]).norm()) < 0.015
+
+    q = named_poses.calibration_pose()
+    q[0, sk.dof_index("shoulder_l_flex")] = math.radians(70)
+    q[0, sk.dof_index("shoulder_r_abduct")], q[0, sk.dof_index("elbow_r_flex")] = math.radians(80), math.radians(60)
+    obs = _render_observation(body_model, actor, q, camera)
+    truth = body_model.pose_rest(actor.rest_vertices[None], q).joints[0]
+    _, off_j = run(off, q.clone(), obs)
+    _, on_j = run(on, q.clone(), obs)
+    for j in (hand_l, hand_r):
+        assert float((on_j[j] - truth[j]).norm()) < float((off_j[j] - truth[j]).norm()) + 0.012

@@ -32,7 +32,11 @@ Step control (per stream, no host sync): Levenberg-Marquardt damping ``mu``; the
 pairs are rebuilt at every iteration; a step is kept when the energy of the
 *previous* pairs at the new pose is lower than at the old pose, else it is undone
 and the damping grows. Joint limits by projection (:func:`skeleton.dof_limits`).
-A weak prior ``0.5 * prior * |q_rot - q_ref_rot|^2`` keeps unobserved DoF still.
+A weak prior ``0.5 * prior * |q_rot - q_ref_rot|^2`` keeps unobserved DoF still, and
+``0.5 * neutral_prior * |q_arm - q_neutral|^2`` pulls the arms towards hanging at the sides
+(:func:`neutral_arms`): an arm hidden behind the body, or a forearm the depth cannot tell folded on
+the chest from hanging beside the hip, goes to the likeliest pose instead of staying wherever a
+database pose put it.
 
 Free space (``LocalOptConfig.free_space``, :mod:`.free_space`): tracking vertices over
 pixels where the depth shows nothing are pulled towards the silhouette in the image
@@ -45,6 +49,7 @@ Glossary: B streams, M tracking vertices, n pairs per stream, N cloud points, J 
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -114,6 +119,13 @@ class LocalOptConfig:
     cloud_weight: float = 1.0
     #: weight of the prior 0.5 * prior * |q_rot - q_ref_rot|^2 that keeps unobserved DoF still
     prior: float = 2e-5
+    #: weight of a prior 0.5 * neutral_prior * |q_arm - q_neutral|^2 on the arm DoF towards arms
+    #: hanging at the sides (:func:`neutral_arms`). Depth at 320x240 hardly tells a forearm folded
+    #: on the chest from one hanging beside the hip, and an arm hidden behind the body has no data
+    #: at all; without it such an arm stays wherever a database pose or the last frame put it. It
+    #: biases an observed raised arm by about a centimetre (tests/track/test_tracker_local.py);
+    #: 1e-5 / 3e-5 / 1e-4 / 3e-4 on the validation clips: README, session 9 (0: off)
+    neutral_prior: float = 3e-5
     #: Levenberg-Marquardt damping: initial value, factor after a rejected and after an accepted step
     damping: float = 1e-2
     damping_up: float = 4.0
@@ -405,10 +417,44 @@ def _rotation_mask(dtype, device) -> torch.Tensor:
         return mask
 
 
-def _prior_terms(pose: torch.Tensor, ref: torch.Tensor, weight: float):
-    """Prior Hessian diagonal (31,) and gradient (B, 31) on the rotational DoF (not the yaw)."""
-    mask = weight * _rotation_mask(pose.dtype, pose.device)
-    return mask, mask * (pose - ref)
+def _prior_terms(pose: torch.Tensor, ref: torch.Tensor, cfg: LocalOptConfig):
+    """Prior Hessian diagonal (31,) and gradient (B, 31): ``cfg.prior`` towards ``ref`` on the
+    rotational DoF (not the yaw), plus ``cfg.neutral_prior`` towards :func:`neutral_arms` on the arm
+    DoF."""
+    mask = cfg.prior * _rotation_mask(pose.dtype, pose.device)
+    grad = mask * (pose - ref)
+    if cfg.neutral_prior > 0:
+        arms = cfg.neutral_prior * _arm_mask(pose.dtype, pose.device)
+        mask = mask + arms
+        grad = grad + arms * (pose - neutral_arms(pose.dtype, pose.device))
+    return mask, grad
+
+
+@functools.lru_cache(maxsize=8)
+def _arm_mask(dtype, device) -> torch.Tensor:
+    """(31,) 1 on the arm DoF (shoulders, elbows, wrists), 0 elsewhere; read only."""
+    with torch.inference_mode(False):
+        mask = torch.zeros(sk.NUM_DOF, dtype=dtype, device=device)
+        mask[11:21] = 1.0
+        return mask
+
+
+#: the arm pose the neutral prior pulls to, degrees per arm DoF: about the mean of the shipped mocap
+#: pose set (arms hanging at the sides, elbows slightly bent; see ``torchtrack/assets``)
+NEUTRAL_ARM_DEGREES = {"shoulder_flex": 10.0, "shoulder_abduct": -30.0, "shoulder_twist": 0.0, "elbow_flex": 15.0,
+                       "wrist_flex": 0.0}
+
+
+@functools.lru_cache(maxsize=8)
+def neutral_arms(dtype=torch.float32, device=None) -> torch.Tensor:
+    """(31,) zeros but the arm DoF, which hold :data:`NEUTRAL_ARM_DEGREES` (radians); read only."""
+    with torch.inference_mode(False):
+        q = torch.zeros(sk.NUM_DOF, dtype=dtype, device=device)
+        for side in ("l", "r"):
+            for name, deg in NEUTRAL_ARM_DEGREES.items():
+                joint, dof = name.split("_")
+                q[sk.dof_index(f"{joint}_{side}_{dof}")] = math.radians(deg)
+        return q
 
 
 def _damped_solve(H: torch.Tensor, g: torch.Tensor, mu: torch.Tensor) -> torch.Tensor:
@@ -474,8 +520,12 @@ def gn_start(model, template: BodyTemplate, poses: torch.Tensor, cfg: LocalOptCo
                    torch.full_like(mu, float("inf")))
 
 
-def _prior_energy(q: torch.Tensor, ref: torch.Tensor, weight: float) -> torch.Tensor:
-    return 0.5 * weight * ((q - ref)[:, 4:] ** 2).sum(1)
+def _prior_energy(q: torch.Tensor, ref: torch.Tensor, cfg: LocalOptConfig) -> torch.Tensor:
+    """The priors' energy (B,) (see :func:`_prior_terms`)."""
+    e = 0.5 * cfg.prior * ((q - ref)[:, 4:] ** 2).sum(1)
+    if cfg.neutral_prior > 0:
+        e = e + 0.5 * cfg.neutral_prior * ((q - neutral_arms(q.dtype, q.device))[:, 11:21] ** 2).sum(1)
+    return e
 
 
 def gn_iterate(model, template: BodyTemplate, state: GNState, observations: Sequence[Observation],
@@ -496,12 +546,12 @@ def gn_iterate(model, template: BodyTemplate, state: GNState, observations: Sequ
             free = free_space_pairs(posed.vertices, observations, cfg.free_space)
             H_f, g_f, e_f = free_space_system(posed.vertices, posed.jacobian, free, cfg.free_space)
             H, g, e_data = H + H_f, g + g_f, e_data + e_f
-        ph, pg = _prior_terms(q, ref, cfg.prior)
-        e_old = e_data + _prior_energy(q, ref, cfg.prior)
+        ph, pg = _prior_terms(q, ref, cfg)
+        e_old = e_data + _prior_energy(q, ref, cfg)
         cand = _clamp(q + _damped_solve(H + torch.diag_embed(ph.expand_as(q)), g + pg, mu), limits)
         jac = keep_jacobian or it < iterations - 1
         posed_c = pose_body(model, template, cand, jacobian=jac)
-        e_new = pair_energy(posed_c, pairs, cfg) + _prior_energy(cand, ref, cfg.prior)
+        e_new = pair_energy(posed_c, pairs, cfg) + _prior_energy(cand, ref, cfg)
         if free is not None:
             e_new = e_new + free_space_energy(posed_c.vertices, free, cfg.free_space)
         acc = e_new < e_old
