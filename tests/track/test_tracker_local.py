@@ -215,7 +215,6 @@ def test_constant_velocity_and_unwrap():
     assert abs(float(unwrap_yaw(q, torch.zeros(1, 31))[0, 3]) - 3.0) < 1e-5
 
 
-
 def test_arm_priors_match_autograd(gen):
     """The priors' gradient and Hessian diagonal against autograd of their energy (float64); the
     neutral arm pose is the documented one."""
@@ -227,6 +226,7 @@ def test_arm_priors_match_autograd(gen):
     assert torch.allclose(g, x.grad, rtol=1e-12, atol=1e-15)
     hess = torch.autograd.functional.hessian(lambda y: lo._prior_energy(y[None], ref[:1], cfg).sum(), q[0])
     assert torch.allclose(hess, torch.diag(h), atol=1e-15)
+    assert lo.ARM_DOFS == slice(11, 21)  # the skeleton's table: shoulders, elbows, wrists
     assert float(h[11:21].min()) == pytest.approx(1e-4 + 3e-5) and float(h[21:].max()) == pytest.approx(3e-5)
     neutral = lo.neutral_arms(torch.float64)
     for side in ("l", "r"):
@@ -236,15 +236,6 @@ def test_arm_priors_match_autograd(gen):
     assert float(neutral[:11].abs().sum() + neutral[21:].abs().sum()) == 0.0
     off = lo.LocalOptConfig(neutral_prior=0.0)
     assert torch.equal(lo._prior_energy(q, ref, off), 0.5 * off.prior * ((q - ref)[:, 4:] ** 2).sum(1))
-
-
-def _render_observation(body_model, actor, pose, camera):
-    from torchtrack.sensor.render import render_depth
-
-    depth = render_depth(body_model.pose_rest(actor.rest_vertices[None], pose).vertices, body_model.faces,
-                         camera).depth[0]
-    return fu.build_observation(depth, camera, (depth > 0).numpy(), lo.SpaceMap.identity(),
-                                torch.Generator().manual_seed(0), 2500)[0]
 
 
 def test_a_hidden_arm_goes_to_the_neutral_pose_and_a_seen_one_stays(body_model, template, camera):
@@ -263,7 +254,7 @@ def test_a_hidden_arm_goes_to_the_neutral_pose_and_a_seen_one_stays(body_model, 
 
     q = named_poses.calibration_pose()
     q[0, 3] = math.pi / 2
-    obs = _render_observation(body_model, actor, q, camera)
+    obs = _observation(body_model, actor, q, camera, torch.Generator().manual_seed(0))
     posed = lo.pose_body(body_model, tpl, q)
     seen = lo.visible_mask(posed.vertices[0], posed.normals[0], obs, on.occlusion_tol)
     arm_l = body_model.dense_weights[tpl.ids][:, [sk.JOINT_NAMES.index(n) for n in ("upperarm_l", "lowerarm_l",
@@ -284,7 +275,7 @@ def test_a_hidden_arm_goes_to_the_neutral_pose_and_a_seen_one_stays(body_model, 
     q = named_poses.calibration_pose()
     q[0, sk.dof_index("shoulder_l_flex")] = math.radians(70)
     q[0, sk.dof_index("shoulder_r_abduct")], q[0, sk.dof_index("elbow_r_flex")] = math.radians(80), math.radians(60)
-    obs = _render_observation(body_model, actor, q, camera)
+    obs = _observation(body_model, actor, q, camera, torch.Generator().manual_seed(0))
     truth = body_model.pose_rest(actor.rest_vertices[None], q).joints[0]
     _, off_j = run(off, q.clone(), obs)
     _, on_j = run(on, q.clone(), obs)

@@ -430,12 +430,16 @@ def _prior_terms(pose: torch.Tensor, ref: torch.Tensor, cfg: LocalOptConfig):
     return mask, grad
 
 
+#: the arm DoF (both shoulders, elbows and wrists), the columns the neutral prior acts on
+ARM_DOFS = slice(sk.dof_index("shoulder_l_flex"), sk.dof_index("wrist_r_flex") + 1)
+
+
 @functools.lru_cache(maxsize=8)
 def _arm_mask(dtype, device) -> torch.Tensor:
-    """(31,) 1 on the arm DoF (shoulders, elbows, wrists), 0 elsewhere; read only."""
+    """(31,) 1 on :data:`ARM_DOFS`, 0 elsewhere; read only."""
     with torch.inference_mode(False):
         mask = torch.zeros(sk.NUM_DOF, dtype=dtype, device=device)
-        mask[11:21] = 1.0
+        mask[ARM_DOFS] = 1.0
         return mask
 
 
@@ -524,7 +528,7 @@ def _prior_energy(q: torch.Tensor, ref: torch.Tensor, cfg: LocalOptConfig) -> to
     """The priors' energy (B,) (see :func:`_prior_terms`)."""
     e = 0.5 * cfg.prior * ((q - ref)[:, 4:] ** 2).sum(1)
     if cfg.neutral_prior > 0:
-        e = e + 0.5 * cfg.neutral_prior * ((q - neutral_arms(q.dtype, q.device))[:, 11:21] ** 2).sum(1)
+        e = e + 0.5 * cfg.neutral_prior * ((q - neutral_arms(q.dtype, q.device))[:, ARM_DOFS] ** 2).sum(1)
     return e
 
 
